@@ -1,0 +1,111 @@
+"""Messages of the slow system (``services/slow_llm``).
+
+The arbiter sends a :class:`SceneQuery` built from the fast system's
+perception and the HD map (never from truth); a worker answers with a
+:class:`DecisionReply` naming one of the offered decisions.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from schemas.base import Message, Stamped, WireEnum
+from schemas.ndarray import NDArray
+from schemas.planner import OBJECT_COLUMNS
+
+__all__ = [
+    "AdjacentLane",
+    "Decision",
+    "DecisionReply",
+    "ReasoningTrace",
+    "RoadContext",
+    "SceneQuery",
+]
+
+
+class Decision(WireEnum):
+    """High-level manoeuvres the slow system may choose (DESIGN §7)."""
+
+    HOLD = "HOLD"
+    PROCEED = "PROCEED"
+    CREEP = "CREEP"
+    NUDGE_LEFT = "NUDGE_LEFT"
+    NUDGE_RIGHT = "NUDGE_RIGHT"
+    LANE_CHANGE_LEFT = "LANE_CHANGE_LEFT"
+    LANE_CHANGE_RIGHT = "LANE_CHANGE_RIGHT"
+    OVERTAKE_LEFT = "OVERTAKE_LEFT"
+    STOP = "STOP"
+
+
+class AdjacentLane(Message):
+    """A lane beside the ego's, from the HD map."""
+
+    SCHEMA = "AdjacentLane"
+
+    side: str = Field(pattern="^(left|right)$")
+    offset: int = Field(ge=1, description="1 = next lane, 2 = the one after")
+    same_direction: bool
+    crossable: bool = Field(description="marking allows crossing (not solid)")
+
+
+class RoadContext(Message):
+    """Road topology around the ego, from the HD map."""
+
+    SCHEMA = "RoadContext"
+
+    in_junction: bool
+    distance_to_junction_m: float | None = None
+    adjacent: list[AdjacentLane] = Field(default_factory=list)
+    signal_ahead: bool = False
+    stop_sign_ahead: bool = False
+    speed_limit_mps: float = Field(default=0.0, ge=0.0)
+
+
+class SceneQuery(Stamped):
+    """Ask a worker for a decision."""
+
+    SCHEMA = "SceneQuery"
+
+    request_id: str = Field(min_length=1, max_length=128)
+    run: str = ""
+    offered: list[Decision] = Field(min_length=1)
+    ego_speed_mps: float = Field(ge=0.0)
+    stopped_for_s: float = Field(ge=0.0)
+    objects: NDArray("float32", (None, len(OBJECT_COLUMNS))) = Field(
+        description="perceived objects in the ego frame, columns OBJECT_COLUMNS"
+    )
+    red_light_prob: float = Field(ge=0.0, le=1.0)
+    stop_sign_prob: float = Field(ge=0.0, le=1.0)
+    junction_prob: float = Field(ge=0.0, le=1.0)
+    road: RoadContext
+    deadline_s: float = Field(gt=0.0, description="wall-clock budget for the answer")
+
+
+class ReasoningTrace(Message):
+    """The three chain-of-thought phases of the LeAD prompt."""
+
+    SCHEMA = "ReasoningTrace"
+
+    perception: str = ""
+    feasibility: str = ""
+    decision: str = ""
+
+
+class DecisionReply(Message):
+    """A worker's answer."""
+
+    SCHEMA = "DecisionReply"
+
+    request_id: str
+    worker_id: str
+    decision: Decision
+    reasoning: ReasoningTrace
+    valid: bool = Field(description="False when the answer was replaced by HOLD")
+    fallback_reason: str | None = None
+    backend: str
+    model: str = ""
+    latency_s: float = Field(ge=0.0)
+    prompt_tokens: int = Field(default=0, ge=0)
+    completion_tokens: int = Field(default=0, ge=0)
+    cache_hit: bool = False
+    scene_text: str = ""

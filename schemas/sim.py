@@ -1,0 +1,414 @@
+"""Messages of the world service (``services/sim``).
+
+Conventions: world frame x east, y north, yaw counter-clockwise from +x
+[rad]. The ego frame has x forward and y to the left. Arrays carry the
+bulk data; their columns are named by the ``*_COLUMNS`` constants.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Any
+
+from pydantic import Field
+
+from schemas.arbiter import Mode
+from schemas.base import Message, Stamped, WireEnum
+from schemas.ndarray import NDArray
+from schemas.route import RouteSpec
+
+__all__ = [
+    "ACTOR_COLUMNS",
+    "ActorKind",
+    "AdminOp",
+    "AdminReply",
+    "AdminRequest",
+    "ControlCommand",
+    "CrosswalkData",
+    "EgoTruth",
+    "EventKind",
+    "JunctionControl",
+    "JunctionData",
+    "LaneData",
+    "LaneMarking",
+    "MapData",
+    "MapRequest",
+    "NavCommand",
+    "PolygonData",
+    "SensorFrame",
+    "SignalGroupData",
+    "SignalState",
+    "SimEvent",
+    "SimState",
+    "SimStatus",
+    "StopSignData",
+    "TimeMode",
+    "TurnKind",
+    "WorldTruth",
+]
+
+
+class NavCommand(enum.IntEnum):
+    """Navigation command of a route point (CARLA ``RoadOption`` codes)."""
+
+    LEFT = 1
+    RIGHT = 2
+    STRAIGHT = 3
+    LANE_FOLLOW = 4
+    CHANGE_LANE_LEFT = 5
+    CHANGE_LANE_RIGHT = 6
+
+
+class ActorKind(enum.IntEnum):
+    """Kind code of an actor row in :class:`WorldTruth`."""
+
+    VEHICLE = 1
+    PEDESTRIAN = 2
+    BICYCLE = 3
+    STATIC = 4
+
+
+class SignalState(enum.IntEnum):
+    """Lamp state code of a signal group."""
+
+    OFF = 0
+    GREEN = 1
+    YELLOW = 2
+    RED = 3
+
+
+ACTOR_COLUMNS: tuple[str, ...] = (
+    "x_m",
+    "y_m",
+    "yaw_rad",
+    "speed_mps",
+    "length_m",
+    "width_m",
+)
+"""Columns of ``WorldTruth.actor_states``."""
+
+
+class SensorFrame(Stamped):
+    """What the ego's sensors report at one tick (the fast system's input).
+
+    ``lidar_bev`` is (channels, rows, cols) uint8: 0 obstacle hits of this
+    sweep, 1 obstacle hits of an earlier sweep re-projected into the current
+    ego frame (motion is visible as the difference), 2 ground intensity
+    (lane paint returns strongly). Row 0 is the farthest ahead, column 0
+    the farthest left; the ego sits at (``bev_ego_row_px``,
+    ``bev_ego_col_px``). Camera strips are (pixels, 4) float32 of R, G, B
+    in [0, 1] and depth [m], pixel 0 at the left edge.
+    """
+
+    SCHEMA = "SensorFrame"
+
+    route_id: str = ""
+    lidar_bev: NDArray("uint8", (None, None, None))
+    bev_m_per_px: float = Field(gt=0.0)
+    bev_ego_row_px: int = Field(ge=0)
+    bev_ego_col_px: int = Field(ge=0)
+    camera_front: NDArray("float32", (None, 4))
+    camera_left: NDArray("float32", (None, 4))
+    camera_right: NDArray("float32", (None, 4))
+    camera_fov_deg: float = Field(gt=0.0, le=180.0)
+    camera_yaws_deg: list[float] = Field(
+        min_length=3, max_length=3, description="front, left, right mount yaw"
+    )
+    speed_mps: float
+    gnss_x_m: float
+    gnss_y_m: float
+    compass_rad: float
+    route_xy_m: NDArray("float32", (None, 2)) = Field(
+        description="sparse route plan in the world frame"
+    )
+    route_commands: NDArray("uint8", (None,)) = Field(
+        description="NavCommand code of each route point"
+    )
+
+
+class EgoTruth(Message):
+    """Privileged ego state."""
+
+    SCHEMA = "EgoTruth"
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float
+    steer: float = Field(ge=-1.0, le=1.0, description="applied steering")
+    length_m: float = Field(gt=0.0)
+    width_m: float = Field(gt=0.0)
+    lane_id: int = Field(description="lane the ego is on, -1 when none")
+
+
+class WorldTruth(Stamped):
+    """Privileged world state for the expert, viewers and recorders only."""
+
+    SCHEMA = "WorldTruth"
+
+    route_id: str
+    ego: EgoTruth
+    actor_ids: NDArray("int32", (None,))
+    actor_kinds: NDArray("uint8", (None,)) = Field(description="ActorKind codes")
+    actor_states: NDArray("float32", (None, len(ACTOR_COLUMNS))) = Field(
+        description="one row per actor, columns ACTOR_COLUMNS"
+    )
+    actor_lanes: NDArray("int32", (None,)) = Field(
+        description="lane id of each actor, -1 when off the lane graph"
+    )
+    signal_states: NDArray("uint8", (None,)) = Field(
+        description="SignalState code per signal group, indexed by group id"
+    )
+    route_lane_ids: NDArray("int32", (None,)) = Field(
+        description="lanes the route drives through, in order"
+    )
+    route_progress_m: float = Field(ge=0.0)
+    route_length_m: float = Field(ge=0.0)
+    scenarios_active: list[str] = Field(default_factory=list)
+
+
+class ControlCommand(Stamped):
+    """Actuation for tick ``tick`` (answers ``SensorFrame(tick)``)."""
+
+    SCHEMA = "ControlCommand"
+
+    steer: float = Field(ge=-1.0, le=1.0, description="+1 is full left")
+    throttle: float = Field(ge=0.0, le=1.0)
+    brake: float = Field(ge=0.0, le=1.0)
+    source: str = Field(default="", max_length=64)
+    mode: Mode | None = Field(default=None, description="arbiter mode, if any")
+
+
+class EventKind(WireEnum):
+    """What a :class:`SimEvent` reports."""
+
+    ROUTE_STARTED = "route_started"
+    ROUTE_ENDED = "route_ended"
+    INFRACTION = "infraction"
+    SCENARIO_TRIGGERED = "scenario_triggered"
+    LATE_CONTROL = "late_control"
+    WATCHDOG_BRAKE = "watchdog_brake"
+
+
+class SimEvent(Stamped):
+    """Something noteworthy happened in the world."""
+
+    SCHEMA = "SimEvent"
+
+    kind: EventKind
+    route_id: str
+    message: str = ""
+    infraction: str | None = Field(
+        default=None, description="Leaderboard record key, for infractions"
+    )
+    x_m: float | None = None
+    y_m: float | None = None
+    detail: dict[str, str | float | int | bool] = Field(default_factory=dict)
+
+
+class LaneMarking(WireEnum):
+    """Paint on one side of a lane."""
+
+    NONE = "none"
+    DASHED = "dashed"
+    SOLID = "solid"
+    DOUBLE_SOLID = "double_solid"
+    KERB = "kerb"
+
+
+class TurnKind(WireEnum):
+    """Manoeuvre a junction connector lane performs."""
+
+    STRAIGHT = "straight"
+    LEFT = "left"
+    RIGHT = "right"
+
+
+class JunctionControl(WireEnum):
+    """How right of way is given at a junction."""
+
+    SIGNAL = "signal"
+    ALL_WAY_STOP = "all_way_stop"
+    MINOR_STOP = "minor_stop"
+    PRIORITY = "priority"
+    MERGE = "merge"
+
+
+class LaneData(Message):
+    """One lane: a directed centre line with width and neighbours."""
+
+    SCHEMA = "LaneData"
+
+    id: int = Field(ge=0)
+    road_id: int = Field(description="road the lane belongs to, -1 for connectors")
+    centre_m: NDArray("float32", (None, 2))
+    width_m: float = Field(gt=0.0)
+    speed_limit_mps: float = Field(gt=0.0)
+    junction_id: int = Field(default=-1, description="junction of a connector")
+    turn: TurnKind | None = None
+    successors: list[int] = Field(default_factory=list)
+    predecessors: list[int] = Field(default_factory=list)
+    left_id: int = Field(default=-1, description="lane to the left, -1 if none")
+    left_same_direction: bool = False
+    right_id: int = Field(default=-1, description="lane to the right, -1 if none")
+    right_same_direction: bool = False
+    left_marking: LaneMarking = LaneMarking.NONE
+    right_marking: LaneMarking = LaneMarking.NONE
+
+
+class JunctionData(Message):
+    """A junction: its area, connectors and where connectors conflict."""
+
+    SCHEMA = "JunctionData"
+
+    id: int = Field(ge=0)
+    node: str = Field(description="road-graph node id")
+    control: JunctionControl
+    polygon_m: NDArray("float32", (None, 2))
+    connector_ids: list[int]
+    conflict_lanes: NDArray("int32", (None, 2)) = Field(
+        description="pairs of connector lane ids whose paths overlap"
+    )
+    conflict_s_m: NDArray("float32", (None, 4)) = Field(
+        description="overlap interval on each: a_start, a_end, b_start, b_end"
+    )
+
+
+class SignalGroupData(Message):
+    """Lamps that always show the same colour, and their phase cycle."""
+
+    SCHEMA = "SignalGroupData"
+
+    id: int = Field(ge=0)
+    junction_id: int
+    lane_ids: list[int] = Field(description="incoming lanes the group controls")
+    stop_lines_m: NDArray("float32", (None, 2, 2)) = Field(
+        description="stop line segment of each controlled lane"
+    )
+    lamps_m: NDArray("float32", (None, 3)) = Field(
+        description="lamp posts: x, y, facing yaw"
+    )
+    cycle_s: float = Field(gt=0.0)
+    green_start_s: float = Field(ge=0.0)
+    green_s: float = Field(ge=0.0)
+    yellow_s: float = Field(ge=0.0)
+
+
+class StopSignData(Message):
+    """A stop sign and the stop line it governs."""
+
+    SCHEMA = "StopSignData"
+
+    id: int = Field(ge=0)
+    lane_id: int
+    junction_id: int
+    stop_line_m: NDArray("float32", (2, 2))
+    sign_m: NDArray("float32", (3,)) = Field(description="x, y, facing yaw")
+
+
+class CrosswalkData(Message):
+    """A pedestrian crossing over one or more lanes."""
+
+    SCHEMA = "CrosswalkData"
+
+    id: int = Field(ge=0)
+    polygon_m: NDArray("float32", (None, 2))
+    lane_ids: list[int]
+
+
+class PolygonData(Message):
+    """A footprint: building, prop, sidewalk area."""
+
+    SCHEMA = "PolygonData"
+
+    kind: str = Field(max_length=32)
+    polygon_m: NDArray("float32", (None, 2))
+
+
+class MapRequest(Message):
+    """Ask the world for its HD map."""
+
+    SCHEMA = "MapRequest"
+
+
+class MapData(Message):
+    """The HD map of the loaded town (never contains dynamic state)."""
+
+    SCHEMA = "MapData"
+
+    town: str
+    seed: int
+    bounds_m: list[float] = Field(
+        min_length=4, max_length=4, description="min_x, min_y, max_x, max_y"
+    )
+    lanes: list[LaneData]
+    junctions: list[JunctionData]
+    signal_groups: list[SignalGroupData]
+    stop_signs: list[StopSignData]
+    crosswalks: list[CrosswalkData]
+    sidewalks: list[PolygonData]
+    buildings: list[PolygonData]
+
+
+class AdminOp(WireEnum):
+    """Operations of the ``sim/admin`` queryable."""
+
+    LOAD_ROUTE = "load_route"
+    START = "start"
+    STOP = "stop"
+    STATUS = "status"
+    RESULTS = "results"
+
+
+class TimeMode(WireEnum):
+    """How the world clock advances (DESIGN §4)."""
+
+    LOCKSTEP = "lockstep"
+    REALTIME = "realtime"
+
+
+class SimState(WireEnum):
+    """Lifecycle of the world service."""
+
+    IDLE = "idle"
+    LOADED = "loaded"
+    RUNNING = "running"
+    ENDED = "ended"
+
+
+class AdminRequest(Message):
+    """A command to the world service."""
+
+    SCHEMA = "AdminRequest"
+
+    op: AdminOp
+    route: RouteSpec | None = Field(default=None, description="for load_route")
+    seed: int = 0
+    time_mode: TimeMode = TimeMode.LOCKSTEP
+
+
+class SimStatus(Message):
+    """Where the world service stands."""
+
+    SCHEMA = "SimStatus"
+
+    state: SimState
+    route_id: str = ""
+    tick: int = 0
+    sim_time_s: float = 0.0
+    route_progress_pct: float = 0.0
+    time_mode: TimeMode = TimeMode.LOCKSTEP
+    end_status: str = ""
+
+
+class AdminReply(Message):
+    """Answer to an :class:`AdminRequest`."""
+
+    SCHEMA = "AdminReply"
+
+    ok: bool
+    message: str = ""
+    status: SimStatus
+    record: dict[str, Any] | None = Field(
+        default=None, description="Leaderboard route record, for results"
+    )

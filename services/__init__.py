@@ -1,0 +1,1 @@
+"""The services of the LeAD stack; ``lead`` (services.lead) is the entry point."""

@@ -1,0 +1,1 @@
+"""Plumbing shared by every service: the bus, config, logging, CLI flags."""

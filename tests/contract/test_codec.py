@@ -1,0 +1,161 @@
+"""The codec round-trips every message and fails only with DecodeError."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from schemas import MESSAGES, ControlCommand, DecodeError, SensorFrame, decode, encode
+from schemas.base import Message
+from tests.strategies import models
+
+FAST = settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+
+
+@pytest.mark.parametrize("model", MESSAGES, ids=lambda m: m.SCHEMA)
+def test_every_message_round_trips(model: type[Message]) -> None:
+    @FAST
+    @given(models(model))
+    def check(message: Message) -> None:
+        payload = encode(message)
+        again = decode(payload, model)
+        assert again == message
+        assert encode(again) == payload
+
+    check()
+
+
+@pytest.mark.parametrize("model", MESSAGES, ids=lambda m: m.SCHEMA)
+def test_arbitrary_bytes_raise_only_decode_error(model: type[Message]) -> None:
+    @FAST
+    @given(st.binary(max_size=256))
+    def check(data: bytes) -> None:
+        with contextlib.suppress(DecodeError):
+            decode(data, model)
+
+    check()
+
+
+_VALUES = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=8)
+    | st.binary(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+
+
+@pytest.mark.parametrize("model", MESSAGES, ids=lambda m: m.SCHEMA)
+def test_hostile_maps_raise_only_decode_error(model: type[Message]) -> None:
+    """Well-formed msgpack with the right schema name but junk fields."""
+    keys = st.sampled_from([*model.model_fields, "extra"])
+
+    @FAST
+    @given(st.dictionaries(keys, _VALUES, max_size=6))
+    def check(body: dict[str, object]) -> None:
+        body = {**body, "schema": model.SCHEMA, "v": model.VERSION}
+        with contextlib.suppress(DecodeError):
+            decode(msgpack.packb(body, use_bin_type=True), model)
+
+    check()
+
+
+def _command() -> ControlCommand:
+    return ControlCommand(tick=3, sim_time_s=0.15, steer=0.1, throttle=0.4, brake=0.0)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "reason"),
+    [
+        (lambda b: b"\xc1", "not msgpack"),
+        (lambda b: msgpack.packb([1, 2]), "not a map"),
+        (lambda b: {**b, "schema": "Plan"}, "schema is 'Plan'"),
+        (lambda b: {**b, "v": 99}, "version 99 is not supported"),
+        (lambda b: {k: v for k, v in b.items() if k != "v"}, "version None"),
+        (lambda b: {**b, "steer": 3.0}, "steer"),
+        (lambda b: {**b, "tick": "3"}, "tick"),
+        (lambda b: {**b, "surprise": 1}, "surprise"),
+        (lambda b: {**b, "steer": float("nan")}, "steer"),
+    ],
+)
+def test_decode_errors_say_why(mutate, reason: str) -> None:
+    body = msgpack.unpackb(encode(_command()))
+    out = mutate(body)
+    payload = out if isinstance(out, bytes) else msgpack.packb(out)
+    with pytest.raises(DecodeError, match=reason):
+        decode(payload, ControlCommand)
+
+
+def test_arrays_decode_without_copy_and_read_only() -> None:
+    frame = sensor_frame()
+    payload = encode(frame)
+    again = decode(payload, SensorFrame)
+    assert again.lidar_bev.dtype == np.uint8 and again.lidar_bev.shape == (3, 128, 128)
+    assert not again.lidar_bev.flags.writeable  # a view of the payload bytes
+    assert not again.lidar_bev.flags.owndata
+    np.testing.assert_array_equal(again.camera_front, frame.camera_front)
+
+
+def test_array_length_and_dtype_are_checked() -> None:
+    body = msgpack.unpackb(encode(sensor_frame()), raw=False)
+    body["camera_left"]["data"] = body["camera_left"]["data"][:-4]
+    with pytest.raises(DecodeError, match="camera_left"):
+        decode(msgpack.packb(body, use_bin_type=True), SensorFrame)
+    body = msgpack.unpackb(encode(sensor_frame()), raw=False)
+    body["lidar_bev"]["dtype"] = "<f4"
+    with pytest.raises(DecodeError, match="lidar_bev"):
+        decode(msgpack.packb(body, use_bin_type=True), SensorFrame)
+
+
+def test_wrong_dtype_is_refused_at_construction() -> None:
+    with pytest.raises(ValueError, match="dtype"):
+        sensor_frame(camera_front=np.zeros((128, 4), np.float64))
+
+
+def sensor_frame(**overrides: object) -> SensorFrame:
+    rng = np.random.default_rng(0)
+    values: dict[str, object] = dict(
+        tick=7,
+        sim_time_s=0.35,
+        lidar_bev=rng.integers(0, 255, (3, 128, 128), dtype=np.uint8),
+        bev_m_per_px=0.375,
+        bev_ego_row_px=96,
+        bev_ego_col_px=64,
+        camera_front=rng.random((128, 4), dtype=np.float32),
+        camera_left=rng.random((128, 4), dtype=np.float32),
+        camera_right=rng.random((128, 4), dtype=np.float32),
+        camera_fov_deg=60.0,
+        camera_yaws_deg=[0.0, 60.0, -60.0],
+        speed_mps=4.2,
+        gnss_x_m=10.0,
+        gnss_y_m=-3.0,
+        compass_rad=0.3,
+        route_xy_m=rng.random((30, 2), dtype=np.float32),
+        route_commands=np.full(30, 4, np.uint8),
+    )
+    values.update(overrides)
+    return SensorFrame(**values)
+
+
+def test_sensor_frame_codec_cost_is_reported() -> None:
+    """Not a timing assertion: prints the figure `lead bench` also reports."""
+    frame = sensor_frame()
+    n = 200
+    start = time.perf_counter()
+    for _ in range(n):
+        decode(encode(frame), SensorFrame)
+    per_round_trip_us = (time.perf_counter() - start) / n * 1e6
+    print(f"SensorFrame encode+decode: {per_round_trip_us:.0f} us")
+    assert per_round_trip_us > 0

@@ -1,0 +1,64 @@
+"""Queue policies and counters of the bus machinery (in memory)."""
+
+from __future__ import annotations
+
+import pytest
+
+from schemas import ControlCommand, SimEvent
+from schemas.sim import EventKind
+from schemas.topics import CONTROL, EVENTS
+from services.common.fake_bus import FakeBus, FakeNetwork
+from services.common.log import RateLimiter
+
+
+def event(tick: int) -> SimEvent:
+    return SimEvent(tick=tick, sim_time_s=0.0, kind=EventKind.INFRACTION, route_id="r")
+
+
+def test_fifo_overflow_drops_the_oldest_and_counts() -> None:
+    bus = FakeBus(FakeNetwork())
+    sub = bus.subscribe(EVENTS)
+    depth = EVENTS.qos.depth
+    for tick in range(depth + 5):
+        bus.publish(EVENTS, event(tick))
+    got = sub.drain()
+    assert len(got) == depth
+    assert got[0].tick == 5 and got[-1].tick == depth + 4
+    assert sub.overflowed == 5
+    assert bus.counters.total("overflow/") == 5
+
+
+def test_on_message_callback_errors_are_counted_not_raised() -> None:
+    bus = FakeBus(FakeNetwork())
+
+    def boom(message: ControlCommand) -> None:
+        raise RuntimeError("bad callback")
+
+    sub = bus.subscribe(CONTROL, on_message=boom)
+    bus.publish(
+        CONTROL, ControlCommand(tick=0, sim_time_s=0, steer=0, throttle=0, brake=0)
+    )
+    assert sub.recv(0.1) is not None
+    assert bus.counters.total("callback_error/") == 1
+
+
+def test_closed_subscription_wakes_waiters() -> None:
+    bus = FakeBus(FakeNetwork())
+    sub = bus.subscribe(CONTROL)
+    bus.close()
+    assert sub.recv(5.0) is None
+
+
+def test_rate_limiter_allows_one_per_interval_and_counts_the_rest() -> None:
+    limiter = RateLimiter(interval_s=60.0)
+    assert limiter.allow("k") == (True, 0)
+    assert limiter.allow("k") == (False, 0)
+    assert limiter.allow("k") == (False, 0)
+    assert limiter.allow("other") == (True, 0)
+
+
+def test_bad_worker_count_is_refused() -> None:
+    from schemas.topics import ADMIN
+
+    with pytest.raises(ValueError):
+        FakeBus().serve(ADMIN, lambda r: r, workers=0)
