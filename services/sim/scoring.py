@@ -757,6 +757,11 @@ class RouteScorer:
         self._outside_lanes_recorded = False
 
     @property
+    def progress_m(self) -> float:
+        """Distance along the dense route that route completion has reached."""
+        return float(self.route.accum_m[self._completion.index])
+
+    @property
     def completion_pct(self) -> float:
         """Route completion in percent."""
         return self._completion.completion_pct

@@ -1,0 +1,130 @@
+"""Vehicle kinematics and car-following rules, vectorised over vehicles.
+
+- Kinematic bicycle (``research/sim.md`` §1, §4): rear-axle reference,
+  ``x' = v cos(yaw)``, ``y' = v sin(yaw)``, ``yaw' = v tan(delta) / L``.
+- IDM (Treiber et al.) with the highway-env constants: comfortable
+  acceleration 3 m/s^2, comfortable braking 5 m/s^2, delta 4, time headway
+  1.5 s, jam distance measured bumper to bumper.
+- Pure pursuit steering on a look-ahead point.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.sim.world.geometry import wrap_angle
+
+__all__ = [
+    "EGO_LENGTH_M",
+    "EGO_WHEELBASE_M",
+    "EGO_WIDTH_M",
+    "EgoParams",
+    "bicycle_step",
+    "idm_accel",
+    "pure_pursuit_steer",
+    "time_to_cover",
+]
+
+EGO_LENGTH_M = 4.6
+"""Ego footprint length [m] (a mid-size sedan)."""
+EGO_WIDTH_M = 1.9
+"""Ego footprint width [m]."""
+EGO_WHEELBASE_M = 2.8
+"""Ego wheelbase [m]."""
+
+IDM_DELTA = 4.0
+IDM_COMFORT_DECEL_MPS2 = 3.0
+IDM_MAX_DECEL_MPS2 = 8.0
+
+
+class EgoParams:
+    """Actuation of the ego car (engineering values, see research/sim.md §4)."""
+
+    max_steer_rad = 0.55
+    """Road-wheel angle at steer = ±1."""
+    steer_tau_s = 0.1
+    """First-order lag of the steering actuator."""
+    max_accel_mps2 = 3.5
+    """Full-throttle acceleration at standstill."""
+    top_speed_mps = 30.0
+    max_brake_mps2 = 8.0
+    """Full-brake deceleration (about mu * g)."""
+    drag_per_mps = 0.02
+    """Rolling and air drag as deceleration per m/s of speed."""
+
+
+def bicycle_step(
+    x: np.ndarray,
+    y: np.ndarray,
+    yaw: np.ndarray,
+    v: np.ndarray,
+    steer_rad: np.ndarray,
+    accel: np.ndarray,
+    wheelbase: np.ndarray | float,
+    dt: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One explicit step of the kinematic bicycle about the body centre.
+
+    Speeds never go negative (no reversing).
+    """
+    v_new = np.maximum(v + accel * dt, 0.0)
+    v_mid = 0.5 * (v + v_new)
+    beta = np.arctan(0.5 * np.tan(steer_rad))
+    yaw_rate = v_mid * np.sin(beta) / (np.asarray(wheelbase) / 2.0)
+    heading = yaw + beta
+    x_new = x + v_mid * np.cos(heading) * dt
+    y_new = y + v_mid * np.sin(heading) * dt
+    return x_new, y_new, np.asarray(wrap_angle(yaw + yaw_rate * dt)), v_new
+
+
+def pure_pursuit_steer(
+    x: np.ndarray,
+    y: np.ndarray,
+    yaw: np.ndarray,
+    target: np.ndarray,
+    wheelbase: np.ndarray | float,
+    max_steer: float,
+) -> np.ndarray:
+    """Road-wheel angle that arcs the body centre onto ``target`` (N, 2)."""
+    dx = target[..., 0] - x
+    dy = target[..., 1] - y
+    alpha = np.asarray(wrap_angle(np.arctan2(dy, dx) - yaw))
+    ld = np.maximum(np.hypot(dx, dy), 1.0)
+    # geometry about the centre: curvature 2 sin(alpha) / ld, beta-corrected
+    kappa = 2.0 * np.sin(alpha) / ld
+    steer = np.arctan(kappa * np.asarray(wheelbase))
+    return np.clip(steer, -max_steer, max_steer)
+
+
+def idm_accel(
+    v: np.ndarray,
+    v0: np.ndarray,
+    gap: np.ndarray,
+    dv: np.ndarray,
+    a_max: np.ndarray | float,
+    b_comf: np.ndarray | float,
+    headway_s: np.ndarray | float,
+    jam_m: np.ndarray | float,
+) -> np.ndarray:
+    """IDM acceleration; ``gap`` bumper to bumper (inf: free road), ``dv = v - v_leader``."""
+    v0 = np.maximum(v0, 0.01)
+    free = 1.0 - np.power(np.clip(v / v0, 0.0, 10.0), IDM_DELTA)
+    s_star = jam_m + np.maximum(0.0, v * headway_s + v * dv / (2.0 * np.sqrt(a_max * b_comf)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.05)) ** 2, 0.0)
+    acc = a_max * (free - interaction)
+    return np.clip(acc, -IDM_MAX_DECEL_MPS2, a_max)
+
+
+def time_to_cover(distance_m: float, v: float, v_max: float, accel: float = 2.0) -> float:
+    """Time to cover ``distance_m`` from speed ``v``, accelerating up to ``v_max``."""
+    if distance_m <= 0:
+        return 0.0
+    v_max = max(v_max, 0.5)
+    v = min(max(v, 0.0), v_max)
+    d_acc = (v_max * v_max - v * v) / (2 * accel)
+    if distance_m <= d_acc:
+        return (-v + math.sqrt(v * v + 2 * accel * distance_m)) / accel
+    return (v_max - v) / accel + (distance_m - d_acc) / v_max

@@ -1,0 +1,72 @@
+"""Vectorised lane geometry: positions and headings at (lane, s) for many agents.
+
+All lane centre lines are packed into one array with a sort key
+``lane * KEY_SPAN + s``, so a single ``searchsorted`` answers the lookups
+of every vehicle in one call (per-vehicle Python costs more than the
+physics: ``research/sim.md`` §0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.sim.world.road import Town
+
+__all__ = ["LaneTable"]
+
+KEY_SPAN = 1.0e5
+"""Spacing of lanes in the packed sort key (longer than any lane) [m]."""
+
+
+class LaneTable:
+    """Packed lane centre lines of a town."""
+
+    def __init__(self, town: Town) -> None:
+        pts, s, key, start, count = [], [], [], [], []
+        total = 0
+        for lane in town.lanes:
+            p = lane.centre.points
+            pts.append(p)
+            s.append(lane.centre.s)
+            key.append(lane.id * KEY_SPAN + lane.centre.s)
+            start.append(total)
+            count.append(len(p))
+            total += len(p)
+        self.points = np.vstack(pts)
+        self.s = np.concatenate(s)
+        self.key = np.concatenate(key)
+        self.start = np.array(start)
+        self.count = np.array(count)
+        self.length = np.array([lane.length for lane in town.lanes])
+        self.width = np.array([lane.width_m for lane in town.lanes])
+        self.speed_cap = np.array(
+            [min(lane.speed_limit_mps, lane.curve_speed_mps) for lane in town.lanes]
+        )
+        self.is_connector = np.array([lane.is_connector for lane in town.lanes])
+        d = np.diff(self.points, axis=0)
+        seg_heading = np.arctan2(d[:, 1], d[:, 0])
+        self.seg_heading = np.append(seg_heading, seg_heading[-1])
+
+    def _segment(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = np.clip(s, 0.0, self.length[lane])
+        i = np.searchsorted(self.key, lane * KEY_SPAN + s, side="right") - 1
+        i = np.clip(i, self.start[lane], self.start[lane] + self.count[lane] - 2)
+        seg = np.maximum(self.s[i + 1] - self.s[i], 1e-9)
+        frac = np.clip((s - self.s[i]) / seg, 0.0, 1.0)
+        return i, frac
+
+    def pose(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (N, 2) and headings (N,) at arc length ``s`` of ``lane``."""
+        lane = np.asarray(lane, dtype=np.int64)
+        s = np.asarray(s, dtype=np.float64)
+        i, frac = self._segment(lane, s)
+        p = self.points[i] + frac[..., None] * (self.points[i + 1] - self.points[i])
+        return p, self.seg_heading[i]
+
+    def pose_offset(
+        self, lane: np.ndarray, s: np.ndarray, offset: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Like :meth:`pose`, shifted ``offset`` to the left of the centre line."""
+        p, h = self.pose(lane, s)
+        normal = np.stack((-np.sin(h), np.cos(h)), axis=-1)
+        return p + np.asarray(offset)[..., None] * normal, h

@@ -1,0 +1,426 @@
+"""Scenario instances along a route (Leaderboard 1.0 scenarios 1-10 plus
+the edge cases that stall an end-to-end planner).
+
+Each scenario places what must be visible from afar when the route is
+loaded (``setup``) and starts its action once the ego reaches its trigger
+distance along the route (``trigger``), as the Leaderboard's
+``ScenarioTriggerer`` does (``research/leaderboard.md`` §2). Behaviour
+numbers follow the scenario_runner classes where they exist (lead car
+25 m ahead braking hard, pedestrian crossing from behind a prop, oncoming
+car at 5.56 m/s, ...). All randomness comes from the world's scenario
+generator, so a seed fixes every scenario.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from schemas.route import ScenarioSpec, ScenarioType
+from schemas.sim import ActorKind, TurnKind
+from services.sim.world.traffic import FLAG_HAZARD, FLAG_NO_LANE_CHANGE, FLAG_RUNS_RED, FLAG_STATIC, VehicleMode
+
+if TYPE_CHECKING:
+    from services.sim.world.world import World
+
+__all__ = ["Scenario", "build_scenario", "SCENARIO_CLASSES"]
+
+
+class Scenario:
+    """Base: fires once at ``trigger_m`` along the route."""
+
+    kind: ScenarioType
+
+    def __init__(self, spec: ScenarioSpec, index: int) -> None:
+        self.spec = spec
+        self.id = spec.id or f"{spec.type.value}-{index}"
+        self.trigger_m = spec.trigger_m
+        self.params: dict[str, Any] = dict(spec.params)
+        self.fired = False
+        self.done = False
+
+    def p(self, name: str, default: float) -> float:
+        return float(self.params.get(name, default))
+
+    def setup(self, world: World) -> None:
+        """Place what exists from the start of the route."""
+
+    def trigger(self, world: World) -> None:
+        """Start the action (once)."""
+
+    def update(self, world: World) -> None:
+        """Per-tick upkeep after firing."""
+
+    # -- helpers -----------------------------------------------------------------
+    @staticmethod
+    def _lane_spot(world: World, distance_m: float) -> tuple[int, float]:
+        """(lane, s) of the route at ``distance_m`` (a driving lane)."""
+        lane = world.route.lane_at(distance_m)
+        p = world.route.position_at(distance_m)
+        s, _ = world.town.lanes[lane].centre.project(float(p[0]), float(p[1]))
+        return lane, s
+
+    @staticmethod
+    def _opposite(world: World, lane_id: int, s: float) -> tuple[int, float] | None:
+        lane = world.town.lanes[lane_id]
+        if lane.left_id < 0 or lane.left_same_direction:
+            return None
+        opp = world.town.lanes[lane.left_id]
+        p = lane.position(s)
+        s_opp, _ = opp.centre.project(float(p[0]), float(p[1]))
+        return opp.id, s_opp
+
+
+class ControlLoss(Scenario):
+    """LB 1: the ego's steering and throttle get noisy three times."""
+
+    kind = ScenarioType.CONTROL_LOSS
+
+    def trigger(self, world: World) -> None:
+        gaps = (0.0, 35.0, 60.0)
+        self._windows = [self.trigger_m + g for g in gaps]
+        self._next = 0
+
+    def update(self, world: World) -> None:
+        while self._next < len(self._windows) and world.progress_m >= self._windows[self._next]:
+            world.control_noise(self.p("steer_std", 0.06), self.p("throttle_std", 0.08), self.p("duration_s", 2.0))
+            self._next += 1
+        self.done = self._next >= len(self._windows)
+
+
+class LeadVehicleBrake(Scenario):
+    """LB 2: a car appears 25 m ahead, drives on, then brakes hard to a stop."""
+
+    kind = ScenarioType.LEAD_VEHICLE_BRAKE
+
+    def trigger(self, world: World) -> None:
+        lane, s = self._lane_spot(world, world.progress_m + self.p("ahead_m", 25.0))
+        self.slot = world.spawn_vehicle(lane, s, v=max(world.ego.v, 5.0), flags=FLAG_NO_LANE_CHANGE)
+        world.traffic.speed_override[self.slot] = self.p("speed_mps", 8.0)
+        self.brake_at = world.t + self.p("drive_s", 4.0)
+        self.release_at = math.inf
+
+    def update(self, world: World) -> None:
+        tr = world.traffic
+        if self.done or tr.mode[self.slot] == VehicleMode.FREE:
+            self.done = True
+            return
+        if world.t >= self.brake_at and math.isinf(self.release_at):
+            tr.accel_override[self.slot] = -self.p("decel_mps2", 7.0)
+            if tr.v[self.slot] <= 0.05:
+                self.release_at = world.t + self.p("hold_s", 4.0)
+        if world.t >= self.release_at:
+            tr.accel_override[self.slot] = np.nan
+            tr.speed_override[self.slot] = np.nan
+            self.done = True
+
+
+class OccludedPedestrian(Scenario):
+    """LB 3: a pedestrian steps out from behind a parked van."""
+
+    kind = ScenarioType.OCCLUDED_PEDESTRIAN
+
+    def setup(self, world: World) -> None:
+        d = self.trigger_m + self.p("ahead_m", 16.0)
+        lane_id, s = self._lane_spot(world, d)
+        lane = world.town.lanes[lane_id]
+        h = lane.heading_at(s)
+        right = np.array([math.sin(h), -math.cos(h)])
+        base = lane.position(s)
+        van = base + right * (lane.width_m / 2 + 1.3)
+        world.add_prop(float(van[0]), float(van[1]), h, 5.2, 2.1, (0.85, 0.85, 0.8), "static.van")
+        fwd = np.array([math.cos(h), math.sin(h)])
+        start = base + right * (lane.width_m / 2 + 2.0) + fwd * 3.4
+        width = lane.width_m * (2.0 if lane.left_id >= 0 else 1.0) + 2.5
+        end = start - right * (width + lane.width_m / 2 + 1.0)
+        self.walker = world.spawn_walker_scripted(np.array([start, end]), self.p("speed_mps", 2.2), math.inf)
+
+    def trigger(self, world: World) -> None:
+        self.walker.start_s = world.t
+
+
+class CyclistAfterTurn(Scenario):
+    """LB 4: after the ego turns at a junction, a cyclist crosses the exit road."""
+
+    kind = ScenarioType.CYCLIST_AFTER_TURN
+
+    def trigger(self, world: World) -> None:
+        exit_d = world.route_junction_exit_after(world.progress_m)
+        if exit_d is None:
+            self.done = True
+            return
+        d = exit_d + self.p("past_junction_m", 10.0)
+        lane_id, s = self._lane_spot(world, d)
+        lane = world.town.lanes[lane_id]
+        h = lane.heading_at(s)
+        right = np.array([math.sin(h), -math.cos(h)])
+        base = lane.position(s)
+        span = lane.width_m * (2.0 if lane.left_id >= 0 else 1.0) + 4.0
+        start = base + right * (lane.width_m / 2 + 2.5)
+        end = start - right * (span + 2.0)
+        speed = self.p("speed_mps", 4.5)
+        eta_ego = max(exit_d + 10.0 - world.progress_m, 1.0) / max(world.ego.v, 3.0)
+        delay = max(eta_ego - (span / 2) / speed - 0.5, 0.0)
+        world.spawn_walker_scripted(np.array([start, end]), speed, world.t + delay, kind=ActorKind.BICYCLE)
+
+
+class SlowLeadVehicle(Scenario):
+    """LB 5: a slow car ahead (a third of the limit); change lane or follow."""
+
+    kind = ScenarioType.SLOW_LEAD_VEHICLE
+
+    def trigger(self, world: World) -> None:
+        lane, s = self._lane_spot(world, world.progress_m + self.p("ahead_m", 35.0))
+        slot = world.spawn_vehicle(lane, s, v=3.0, flags=FLAG_NO_LANE_CHANGE)
+        world.traffic.speed_override[slot] = world.town.lanes[lane].speed_limit_mps / self.p("slowdown", 3.2)
+
+
+class _Obstacle(Scenario):
+    """A stationary car in the ego lane, with oncoming traffic beside it."""
+
+    at_setup = True
+    offset_m = 0.0
+
+    def setup(self, world: World) -> None:
+        if self.at_setup:
+            self._place(world, self.trigger_m + self.p("ahead_m", 30.0))
+
+    def trigger(self, world: World) -> None:
+        if not self.at_setup:
+            self._place(world, world.progress_m + self.p("ahead_m", 50.0))
+        self._oncoming_next = world.t
+        self._oncoming_count = 0
+
+    def _place(self, world: World, d: float) -> None:
+        lane_id, s = self._lane_spot(world, d)
+        self.lane_id, self.s = lane_id, s
+        lane = world.town.lanes[lane_id]
+        lateral = -self.offset_m
+        self.slot = world.spawn_vehicle(lane_id, s, flags=FLAG_STATIC | FLAG_HAZARD, mode=VehicleMode.PARKED,
+                                        lateral_m=lateral)
+        if self.kind is ScenarioType.BROKEN_DOWN_VEHICLE:
+            h = lane.heading_at(s)
+            back = lane.position(max(s - 9.0, 0.0))
+            world.add_prop(float(back[0]), float(back[1]), h, 0.5, 0.5, (1.0, 0.3, 0.0), "static.triangle")
+
+    def update(self, world: World) -> None:
+        max_cars = int(self.p("oncoming", 3))
+        if self._oncoming_count >= max_cars or world.t < self._oncoming_next:
+            return
+        opp = self._opposite(world, self.lane_id, self.s)
+        if opp is None:
+            self.done = True
+            return
+        opp_lane, opp_s = opp
+        start = max(opp_s - self.p("oncoming_start_m", 70.0), 2.0)
+        if world.spot_free(opp_lane, start, 14.0):
+            slot = world.spawn_vehicle(opp_lane, start, v=self.p("oncoming_speed_mps", 5.56), flags=FLAG_NO_LANE_CHANGE)
+            world.traffic.speed_override[slot] = self.p("oncoming_speed_mps", 5.56) * 1.6
+            self._oncoming_count += 1
+        self._oncoming_next = world.t + self.p("oncoming_gap_s", 7.0)
+
+
+class OvertakeOncoming(_Obstacle):
+    """LB 6: an obstacle car 50 m ahead, an oncoming car in the other lane."""
+
+    kind = ScenarioType.OVERTAKE_ONCOMING
+    at_setup = False
+
+
+class BrokenDownVehicle(_Obstacle):
+    """Edge case (the paper's study): a broken-down car blocks the ego lane
+    of a two-way road; oncoming cars pass in the other lane."""
+
+    kind = ScenarioType.BROKEN_DOWN_VEHICLE
+
+
+class DoubleParked(_Obstacle):
+    """Edge case: a car double-parked half in the lane of a narrow street."""
+
+    kind = ScenarioType.DOUBLE_PARKED
+    offset_m = 0.5
+
+
+class ConstructionZone(Scenario):
+    """Edge case: cones and a barrier close the ego lane for 30 m."""
+
+    kind = ScenarioType.CONSTRUCTION_ZONE
+
+    def setup(self, world: World) -> None:
+        d0 = self.trigger_m + self.p("ahead_m", 30.0)
+        length = self.p("length_m", 30.0)
+        lane_id, s = self._lane_spot(world, d0)
+        lane = world.town.lanes[lane_id]
+        h = lane.heading_at(s)
+        p = lane.position(s)
+        world.add_prop(float(p[0]), float(p[1]), h + math.pi / 2, lane.width_m * 0.8, 0.4, (1.0, 0.55, 0.0), "static.barrier")
+        for k in np.arange(4.0, length + 0.1, 4.0):
+            q = lane.position(min(s + k, lane.length))
+            world.add_prop(float(q[0]), float(q[1]), h, 0.45, 0.45, (1.0, 0.45, 0.0), "static.cone")
+
+
+class JunctionDeadlock(Scenario):
+    """Edge case: a stalled car just past the next junction blocks the ego's
+    exit for a while (an abnormal queue); waiting is the right answer."""
+
+    kind = ScenarioType.JUNCTION_DEADLOCK
+
+    def trigger(self, world: World) -> None:
+        exit_d = world.route_junction_exit_after(world.progress_m)
+        if exit_d is None:
+            self.done = True
+            return
+        lane_id, s = self._lane_spot(world, exit_d + 3.0)
+        self.slot = world.spawn_vehicle(lane_id, s, flags=FLAG_HAZARD | FLAG_NO_LANE_CHANGE, mode=VehicleMode.PARKED)
+        self.release_at = world.t + self.p("duration_s", 30.0)
+
+    def update(self, world: World) -> None:
+        if not self.done and world.t >= self.release_at:
+            tr = world.traffic
+            tr.mode[self.slot] = VehicleMode.DRIVE
+            tr.flags[self.slot] &= ~(FLAG_HAZARD | FLAG_STATIC)
+            self.done = True
+
+
+class KerbPedestrian(Scenario):
+    """Edge case: a pedestrian stands at the kerb right beside the lane."""
+
+    kind = ScenarioType.KERB_PEDESTRIAN
+
+    def setup(self, world: World) -> None:
+        lane_id, s = self._lane_spot(world, self.trigger_m + self.p("ahead_m", 20.0))
+        lane = world.town.lanes[lane_id]
+        h = lane.heading_at(s)
+        right = np.array([math.sin(h), -math.cos(h)])
+        spot = lane.position(s) + right * (lane.width_m / 2 + self.p("kerb_gap_m", 0.45))
+        facing = h + math.pi / 2
+        far = spot + np.array([math.cos(facing), math.sin(facing)]) * 0.01
+        world.spawn_walker_scripted(np.array([spot, far]), 0.0, math.inf)
+
+
+class _JunctionTraffic(Scenario):
+    """Crossing or oncoming cars at the next junction on the route."""
+
+    def _movers(self, world: World) -> list[tuple[int, int]]:
+        """(approach lane, connector) pairs that should carry traffic."""
+        raise NotImplementedError
+
+    def trigger(self, world: World) -> None:
+        info = world.route_next_connector(world.progress_m)
+        if info is None:
+            self.done = True
+            return
+        self.conn, self.entry_d = info
+        count = int(self.p("vehicles", 3))
+        gap = self.p("gap_m", 22.0)
+        for approach, conn in self._movers(world):
+            lane = world.town.lanes[approach]
+            for k in range(count):
+                s = lane.length - self.p("first_m", 25.0) - k * gap
+                if s < 2.0 or not world.spot_free(approach, s, 9.0):
+                    continue
+                slot = world.spawn_vehicle(approach, s, v=min(lane.speed_limit_mps, 8.0), flags=self.flags)
+                world.traffic.set_route(slot, [conn])
+                if self.flags & FLAG_RUNS_RED:
+                    world.traffic.speed_override[slot] = self.p("speed_mps", 10.0)
+
+    flags = FLAG_NO_LANE_CHANGE
+
+    def _conflicting_approaches(self, world: World, want_straight: bool = True) -> list[tuple[int, int]]:
+        town = world.town
+        my_conn = town.lanes[self.conn]
+        junction = town.junctions[my_conn.junction_id]
+        my_road = town.lanes[my_conn.predecessors[0]].road_id
+        out = []
+        seen_roads = set()
+        for c in junction.conflicts_of(self.conn):
+            other = town.lanes[c.other(self.conn)]
+            approach = other.predecessors[0]
+            road = town.lanes[approach].road_id
+            if road == my_road or road in seen_roads:
+                continue
+            if want_straight and other.turn is not TurnKind.STRAIGHT:
+                continue
+            seen_roads.add(road)
+            out.append((approach, other.id))
+        return out
+
+
+class RedLightRunner(_JunctionTraffic):
+    """LB 7: at a signalised junction a crossing car runs its red light."""
+
+    kind = ScenarioType.RED_LIGHT_RUNNER
+    flags = FLAG_NO_LANE_CHANGE | FLAG_RUNS_RED
+
+    def trigger(self, world: World) -> None:
+        info = world.route_next_connector(world.progress_m)
+        if info is None:
+            self.done = True
+            return
+        self.conn, self.entry_d = info
+        town = world.town
+        approach_lane = town.lanes[self.conn].predecessors[0]
+        group = town.signal_of_lane.get(approach_lane)
+        if group is not None:
+            world.force_green(group, self.p("green_s", 15.0))
+        movers = self._conflicting_approaches(world)[:1]
+        ego_eta = max(self.entry_d - world.progress_m, 1.0) / max(world.ego.v, 6.0)
+        speed = self.p("speed_mps", 10.0)
+        for approach, conn in movers:
+            lane = town.lanes[approach]
+            s = max(lane.length - speed * max(ego_eta - 1.0, 1.0), 2.0)
+            slot = world.spawn_vehicle(approach, s, v=speed, flags=self.flags)
+            world.traffic.set_route(slot, [conn])
+            world.traffic.speed_override[slot] = speed
+
+
+class UnprotectedLeft(_JunctionTraffic):
+    """LB 8: turning left across a stream of oncoming cars."""
+
+    kind = ScenarioType.UNPROTECTED_LEFT
+
+    def _movers(self, world: World) -> list[tuple[int, int]]:
+        town = world.town
+        my_conn = town.lanes[self.conn]
+        h_in = town.lanes[my_conn.predecessors[0]].heading_at(town.lanes[my_conn.predecessors[0]].length)
+        out = []
+        for approach, conn in self._conflicting_approaches(world):
+            lane = town.lanes[approach]
+            if abs(((lane.heading_at(lane.length) - h_in - math.pi) + math.pi) % (2 * math.pi) - math.pi) < 0.6:
+                out.append((approach, conn))
+        return out or self._conflicting_approaches(world)[:1]
+
+
+class RightTurnCrossing(_JunctionTraffic):
+    """LB 9: turning right while cars cross from the left."""
+
+    kind = ScenarioType.RIGHT_TURN_CROSSING
+
+    def _movers(self, world: World) -> list[tuple[int, int]]:
+        return self._conflicting_approaches(world)[:1]
+
+
+class UnsignalisedJunction(_JunctionTraffic):
+    """LB 10: crossing traffic at an unsignalised junction."""
+
+    kind = ScenarioType.UNSIGNALISED_JUNCTION
+
+    def _movers(self, world: World) -> list[tuple[int, int]]:
+        return self._conflicting_approaches(world)[:2]
+
+
+SCENARIO_CLASSES: dict[ScenarioType, type[Scenario]] = {
+    cls.kind: cls
+    for cls in (
+        ControlLoss, LeadVehicleBrake, OccludedPedestrian, CyclistAfterTurn, SlowLeadVehicle,
+        OvertakeOncoming, RedLightRunner, UnprotectedLeft, RightTurnCrossing, UnsignalisedJunction,
+        BrokenDownVehicle, ConstructionZone, DoubleParked, JunctionDeadlock, KerbPedestrian,
+    )
+}
+"""The class implementing each scenario type."""
+
+
+def build_scenario(spec: ScenarioSpec, index: int) -> Scenario:
+    return SCENARIO_CLASSES[spec.type](spec, index)

@@ -1,0 +1,297 @@
+"""The ego's sensors: 2D LiDAR rasterised to a BEV histogram, three RGB-D
+camera strips, speedometer, GNSS and compass.
+
+LiDAR and cameras cast rays against the edges of every footprint
+(buildings, props, lamp posts, vehicles, pedestrians) in one vectorised
+numpy computation, which is faster than pymunk's per-ray queries
+(``research/sim.md`` §3). The BEV histogram follows TransFuser's layout
+(``research/leaderboard.md`` §4) at 128 x 128 px and 0.375 m/px: 36 m
+ahead, 12 m behind, 24 m to each side. Its channels:
+
+0. obstacle hits of this sweep,
+1. obstacle hits of the sweep ``history_ticks`` ago, re-projected into the
+   current ego frame (so motion shows as the difference of 0 and 1),
+2. ground intensity: a town raster of LiDAR ground returns in which lane
+   paint is bright, asphalt medium and sidewalks dark, within 30 m.
+
+Camera strips are 128 px wide with a 60-degree field of view, mounted at
+0 and +/-60 degrees (together 180 degrees in front). Each pixel holds R, G,
+B in [0, 1] and depth in metres. Signal lamps and stop signs sit on poles
+above the traffic, so other vehicles do not hide them (buildings do); a
+lamp is only seen from the direction it faces, and shows its colour; a
+stop sign shows as red-white-red.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas.sim import SignalState
+from services.sim.world.graphics import ground_raster
+from services.sim.world.road import Town
+
+__all__ = ["CameraImage", "SensorRig", "SensorSpec", "Scene"]
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """Sensor layout and noise."""
+
+    bev_px: int = 128
+    bev_m_per_px: float = 0.375
+    bev_ego_row_px: int = 96
+    bev_ego_col_px: int = 64
+    lidar_rays: int = 540
+    lidar_range_m: float = 40.0
+    lidar_noise_m: float = 0.03
+    lidar_dropout: float = 0.02
+    ground_range_m: float = 30.0
+    history_ticks: int = 10
+    camera_px: int = 128
+    camera_fov_deg: float = 60.0
+    camera_yaws_deg: tuple[float, float, float] = (0.0, 60.0, -60.0)
+    camera_range_m: float = 60.0
+    camera_forward_m: float = 1.0
+    gnss_noise_m: float = 0.3
+    compass_noise_rad: float = 0.01
+
+
+SKY = np.array([0.55, 0.65, 0.80], np.float32)
+LAMP_RGB = {
+    SignalState.GREEN: np.array([0.1, 1.0, 0.2], np.float32),
+    SignalState.YELLOW: np.array([1.0, 0.85, 0.0], np.float32),
+    SignalState.RED: np.array([1.0, 0.05, 0.05], np.float32),
+    SignalState.OFF: np.array([0.2, 0.2, 0.2], np.float32),
+}
+STOP_RED = np.array([0.85, 0.0, 0.1], np.float32)
+STOP_WHITE = np.array([1.0, 1.0, 1.0], np.float32)
+LAMP_VIEW_RAD = math.radians(60.0)
+"""A lamp or sign is visible within this angle of the direction it faces."""
+LAMP_RANGE_M = 60.0
+
+
+@dataclass
+class Scene:
+    """Edges the rays can hit: (S, 4) segments with colour and a static flag."""
+
+    segments: np.ndarray
+    colours: np.ndarray
+    static: np.ndarray
+
+    @staticmethod
+    def boxes(corners: np.ndarray, colours: np.ndarray, static: bool) -> Scene:
+        """Edges of (N, 4, 2) polygons (each with one colour)."""
+        if len(corners) == 0:
+            return Scene(np.zeros((0, 4), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, bool))
+        a = corners
+        b = np.roll(corners, -1, axis=1)
+        seg = np.concatenate((a, b), axis=-1).reshape(-1, 4).astype(np.float32)
+        col = np.repeat(np.asarray(colours, np.float32), corners.shape[1], axis=0)
+        return Scene(seg, col, np.full(len(seg), static))
+
+    @staticmethod
+    def join(*parts: Scene) -> Scene:
+        return Scene(
+            np.concatenate([p.segments for p in parts]),
+            np.concatenate([p.colours for p in parts]),
+            np.concatenate([p.static for p in parts]),
+        )
+
+
+@dataclass
+class CameraImage:
+    """One RGB-D strip: (W, 4) float32."""
+
+    pixels: np.ndarray
+
+
+def cast(origin: np.ndarray, angles: np.ndarray, seg: np.ndarray, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to the first segment along each ray, and its index (-1: none)."""
+    if len(seg) == 0:
+        return np.full(len(angles), max_range, np.float32), np.full(len(angles), -1)
+    ox, oy = float(origin[0]), float(origin[1])
+    dx = np.cos(angles).astype(np.float32)[:, None]
+    dy = np.sin(angles).astype(np.float32)[:, None]
+    ax = seg[None, :, 0] - ox
+    ay = seg[None, :, 1] - oy
+    ex = (seg[:, 2] - seg[:, 0])[None, :]
+    ey = (seg[:, 3] - seg[:, 1])[None, :]
+    denom = dx * ey - dy * ex
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / denom
+        t = (ax * ey - ay * ex) * inv
+        u = (ax * dy - ay * dx) * inv
+    valid = (u >= 0.0) & (u <= 1.0) & (t > 0.05) & (t < max_range)
+    t = np.where(valid, t, np.float32(np.inf))
+    idx = np.argmin(t, axis=1)
+    best = t[np.arange(len(angles)), idx]
+    hit = np.isfinite(best)
+    return np.where(hit, best, max_range).astype(np.float32), np.where(hit, idx, -1)
+
+
+class SensorRig:
+    """Produces the ego's sensor readings from the world's geometry."""
+
+    def __init__(self, town: Town, spec: SensorSpec, rng: np.random.Generator) -> None:
+        self.town = town
+        self.spec = spec
+        self.rng = rng
+        self.ground, self.ground_origin = ground_raster(town, spec.bev_m_per_px)
+        rows = np.arange(spec.bev_px)
+        cols = np.arange(spec.bev_px)
+        rr, cc = np.meshgrid(rows, cols, indexing="ij")
+        # ego frame of each BEV pixel centre: x forward (up), y left
+        self.bev_x = (spec.bev_ego_row_px - rr - 0.5) * spec.bev_m_per_px
+        self.bev_y = (spec.bev_ego_col_px - cc - 0.5) * spec.bev_m_per_px
+        self.ground_mask = np.hypot(self.bev_x, self.bev_y) <= spec.ground_range_m
+        self.history: deque[np.ndarray] = deque(maxlen=spec.history_ticks + 1)
+        self.ray_angles = np.linspace(-math.pi, math.pi, spec.lidar_rays, endpoint=False)
+        half = math.radians(spec.camera_fov_deg) / 2
+        self.cam_angles = np.linspace(half, -half, spec.camera_px)
+        self._bev = np.zeros((3, spec.bev_px, spec.bev_px), np.uint8)
+        self.lamps = [
+            (g.id, lamp) for g in town.signal_groups for lamp in g.lamps
+        ]
+        self.signs = [stop.sign for stop in town.stop_signs]
+
+    def reset(self) -> None:
+        self.history.clear()
+
+    # -- LiDAR -----------------------------------------------------------------
+    def lidar(self, x: float, y: float, yaw: float, scene: Scene) -> np.ndarray:
+        """Hit points of one sweep, world frame (H, 2)."""
+        spec = self.spec
+        angles = self.ray_angles + yaw
+        near = self._near_scene(scene, x, y, spec.lidar_range_m).segments
+        dist, idx = cast(np.array([x, y]), angles, near, spec.lidar_range_m)
+        hit = idx >= 0
+        keep = hit & (self.rng.random(len(angles)) > spec.lidar_dropout)
+        d = dist[keep] + self.rng.normal(0.0, spec.lidar_noise_m, int(keep.sum()))
+        a = angles[keep]
+        return np.column_stack((x + d * np.cos(a), y + d * np.sin(a)))
+
+    def _splat(self, channel: np.ndarray, pts: np.ndarray, x: float, y: float, yaw: float) -> None:
+        spec = self.spec
+        channel[:] = 0
+        if len(pts) == 0:
+            return
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx, dy = pts[:, 0] - x, pts[:, 1] - y
+        ex = dx * c + dy * s
+        ey = -dx * s + dy * c
+        row = np.floor(spec.bev_ego_row_px - ex / spec.bev_m_per_px).astype(np.int64)
+        col = np.floor(spec.bev_ego_col_px - ey / spec.bev_m_per_px).astype(np.int64)
+        ok = (row >= 0) & (row < spec.bev_px) & (col >= 0) & (col < spec.bev_px)
+        flat = row[ok] * spec.bev_px + col[ok]
+        counts = np.bincount(flat, minlength=spec.bev_px * spec.bev_px)
+        # TransFuser clips at 5 hits per pixel; a 2D sweep rarely exceeds 2
+        channel.reshape(-1)[:] = np.minimum(counts * 128, 255).astype(np.uint8)
+
+    def bev(self, x: float, y: float, yaw: float, scene: Scene) -> np.ndarray:
+        """The (3, 128, 128) uint8 BEV histogram for the ego at (x, y, yaw)."""
+        spec = self.spec
+        hits = self.lidar(x, y, yaw, scene)
+        self.history.append(hits)
+        out = self._bev
+        self._splat(out[0], hits, x, y, yaw)
+        self._splat(out[1], self.history[0], x, y, yaw)
+        c, s = math.cos(yaw), math.sin(yaw)
+        wx = x + self.bev_x * c - self.bev_y * s
+        wy = y + self.bev_x * s + self.bev_y * c
+        gx = np.floor((wx - self.ground_origin[0]) / spec.bev_m_per_px).astype(np.int64)
+        gy = np.floor((wy - self.ground_origin[1]) / spec.bev_m_per_px).astype(np.int64)
+        h, w = self.ground.shape
+        ok = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h) & self.ground_mask
+        ground = np.zeros_like(out[2])
+        ground[ok] = self.ground[gy[ok], gx[ok]]
+        out[2] = ground
+        return out.copy()
+
+    # -- cameras -------------------------------------------------------------------
+    def cameras(self, x: float, y: float, yaw: float, scene: Scene, signal_states: np.ndarray) -> list[np.ndarray]:
+        """Front, left and right strips, each (W, 4) float32."""
+        spec = self.spec
+        origin = np.array([x + spec.camera_forward_m * math.cos(yaw), y + spec.camera_forward_m * math.sin(yaw)])
+        near = self._near_scene(scene, origin[0], origin[1], spec.camera_range_m)
+        strips = []
+        for mount in spec.camera_yaws_deg:
+            axis = yaw + math.radians(mount)
+            angles = self.cam_angles + axis
+            dist, idx = cast(origin, angles, near.segments, spec.camera_range_m)
+            pixels = np.empty((spec.camera_px, 4), np.float32)
+            hit = idx >= 0
+            rgb = np.where(hit[:, None], near.colours[np.maximum(idx, 0)], SKY)
+            if hit.any():
+                seg = near.segments[np.maximum(idx, 0)]
+                normal = np.arctan2(seg[:, 3] - seg[:, 1], seg[:, 2] - seg[:, 0]) + math.pi / 2
+                shade = 0.55 + 0.45 * np.abs(np.cos(normal - angles))
+                rgb = np.where(hit[:, None], rgb * shade[:, None].astype(np.float32), rgb)
+            pixels[:, :3] = rgb
+            pixels[:, 3] = dist
+            static_depth = self._static_depth(origin, angles, near, dist, idx)
+            self._overlay_devices(pixels, origin, axis, static_depth, signal_states)
+            strips.append(pixels)
+        return strips
+
+    @staticmethod
+    def _near_scene(scene: Scene, x: float, y: float, radius: float) -> Scene:
+        seg = scene.segments
+        if len(seg) == 0:
+            return scene
+        lo_x = np.minimum(seg[:, 0], seg[:, 2])
+        hi_x = np.maximum(seg[:, 0], seg[:, 2])
+        lo_y = np.minimum(seg[:, 1], seg[:, 3])
+        hi_y = np.maximum(seg[:, 1], seg[:, 3])
+        near = (hi_x > x - radius) & (lo_x < x + radius) & (hi_y > y - radius) & (lo_y < y + radius)
+        return Scene(seg[near], scene.colours[near], scene.static[near])
+
+    def _static_depth(self, origin: np.ndarray, angles: np.ndarray, near: Scene, dist: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        hit_static = (idx >= 0) & near.static[np.maximum(idx, 0)]
+        if hit_static.all():
+            return dist
+        d, _ = cast(origin, angles, near.segments[near.static], self.spec.camera_range_m)
+        return np.where(hit_static, dist, d)
+
+    def _overlay_devices(
+        self, pixels: np.ndarray, origin: np.ndarray, axis: float, static_depth: np.ndarray, signal_states: np.ndarray
+    ) -> None:
+        half = math.radians(self.spec.camera_fov_deg) / 2
+        w = self.spec.camera_px
+        devices: list[tuple[np.ndarray, list[np.ndarray]]] = []
+        for group, lamp in self.lamps:
+            devices.append((lamp, [LAMP_RGB[SignalState(int(signal_states[group]))]] * 2))
+        for sign in self.signs:
+            devices.append((sign, [STOP_RED, STOP_WHITE, STOP_RED]))
+        for pose, pattern in devices:
+            dx, dy = pose[0] - origin[0], pose[1] - origin[1]
+            d = math.hypot(dx, dy)
+            if d > LAMP_RANGE_M or d < 1.0:
+                continue
+            bearing = math.atan2(dy, dx)
+            rel = (bearing - axis + math.pi) % (2 * math.pi) - math.pi
+            if abs(rel) > half:
+                continue
+            facing = (pose[2] - (bearing + math.pi) + math.pi) % (2 * math.pi) - math.pi
+            if abs(facing) > LAMP_VIEW_RAD:
+                continue
+            col = int(round((half - rel) / (2 * half) * (w - 1)))
+            width = max(len(pattern), int(round(math.atan2(0.8, d) / (2 * half) * w)))
+            start = col - width // 2
+            for k in range(width):
+                c = start + k
+                if 0 <= c < w and d < static_depth[c]:
+                    pixels[c, :3] = pattern[min(k * len(pattern) // width, len(pattern) - 1)]
+                    pixels[c, 3] = d
+
+    # -- proprioception ------------------------------------------------------------
+    def gnss(self, x: float, y: float, yaw: float) -> tuple[float, float, float]:
+        spec = self.spec
+        return (
+            float(x + self.rng.normal(0.0, spec.gnss_noise_m)),
+            float(y + self.rng.normal(0.0, spec.gnss_noise_m)),
+            float((yaw + self.rng.normal(0.0, spec.compass_noise_rad) + math.pi) % (2 * math.pi) - math.pi),
+        )

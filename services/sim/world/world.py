@@ -1,0 +1,547 @@
+"""The world of one route: town, ego, traffic, pedestrians, scenarios,
+sensors and the Leaderboard scorer, advanced in fixed 50 ms ticks.
+
+``World`` is pure: it takes controls and returns plain values. The world
+service (``services/sim/service.py``) moves those over the bus.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.route import RouteSpec
+from schemas.sim import ActorKind, SignalState
+from services.sim.scoring import DenseRoute, RouteScorer, TickSample, tail_crosses_stop_line
+from services.sim.world.corridor import Footprints, footprints
+from services.sim.world.geometry import box_corners, point_in_polygon, wrap_angle
+from services.sim.world.kinematics import (
+    EGO_LENGTH_M,
+    EGO_WHEELBASE_M,
+    EGO_WIDTH_M,
+    EgoParams,
+    bicycle_step,
+)
+from services.sim.world.lanes import LaneTable
+from services.sim.world.pedestrians import Pedestrians, Walker
+from services.sim.world.physics import Physics
+from services.sim.world.road import Town
+from services.sim.world.route import PlannedRoute, plan_route
+from services.sim.world.scenarios import Scenario, build_scenario
+from services.sim.world.sensors import Scene, SensorRig, SensorSpec
+from services.sim.world.towns import load_town
+from services.sim.world.traffic import FLAG_STATIC, Occupant, Traffic, VehicleMode
+
+__all__ = ["Control", "Ego", "SensorReading", "TruthState", "World", "WorldConfig", "WorldEvent"]
+
+EGO_ID = 1
+"""Actor id of the ego."""
+DISTANCE_LIGHT_M = 15.0
+"""Red lights whose stop line is this close are checked (LB1.0 RunningRedLightTest)."""
+STOP_PROXIMITY_M = 50.0
+"""Stop signs this close can target the ego (LB1.0 RunningStopTest)."""
+OUT_OF_LANE_M = 1.3
+"""Allowed distance beyond a lane edge (LB1.0 OutsideRouteLanesTest ALLOWED_OUT_DISTANCE)."""
+WRONG_WAY_RAD = math.radians(120.0)
+"""A lane heading this far from the ego's counts as the opposite direction."""
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """World settings (the sim service's config embeds these)."""
+
+    dt_s: float = 0.05
+    sensors: SensorSpec = field(default_factory=SensorSpec)
+    parked_fraction: float = 0.35
+    """Share of kerb parking spots holding a car."""
+
+
+@dataclass(frozen=True)
+class Control:
+    """Ego actuation: steer in [-1, 1] (+1 full left), throttle and brake in [0, 1]."""
+
+    steer: float = 0.0
+    throttle: float = 0.0
+    brake: float = 0.0
+
+
+@dataclass
+class Ego:
+    x: float
+    y: float
+    yaw: float
+    v: float = 0.0
+    delta: float = 0.0
+    """Applied road-wheel angle [rad]."""
+    length: float = EGO_LENGTH_M
+    width: float = EGO_WIDTH_M
+    applied: Control = field(default_factory=Control)
+
+
+@dataclass(frozen=True)
+class WorldEvent:
+    """Something to report on ``sim/events``."""
+
+    kind: str
+    message: str
+    infraction: str | None = None
+    x_m: float | None = None
+    y_m: float | None = None
+    detail: dict[str, str | float | int | bool] = field(default_factory=dict)
+
+
+@dataclass
+class SensorReading:
+    """What the ego's sensors report (values for a SensorFrame)."""
+
+    bev: np.ndarray
+    cameras: list[np.ndarray]
+    speed_mps: float
+    gnss: tuple[float, float, float]
+
+
+@dataclass
+class TruthState:
+    """Privileged state (values for a WorldTruth)."""
+
+    ids: np.ndarray
+    kinds: np.ndarray
+    states: np.ndarray
+    lanes: np.ndarray
+    flags: np.ndarray
+    next_lanes: np.ndarray
+    signal_states: np.ndarray
+    ego_lane: int
+
+
+class World:
+    """One route's world, from route start to route end."""
+
+    def __init__(self, spec: RouteSpec, *, seed: int = 0, config: WorldConfig | None = None, index: int = 0) -> None:
+        self.config = config or WorldConfig()
+        self.dt = self.config.dt_s
+        self.spec = spec
+        self.town: Town = load_town(spec.town, spec.town_seed)
+        self.route: PlannedRoute = plan_route(self.town, spec)
+        self.table = LaneTable(self.town)
+        seq = np.random.SeedSequence([seed, zlib.crc32(spec.id.encode())])
+        rng_traffic, rng_peds, rng_sensors, rng_scen, rng_noise = (np.random.default_rng(s) for s in seq.spawn(5))
+        self.scenario_rng = rng_scen
+        self._noise_rng = rng_noise
+        self._next_aid = 100
+        self.t = 0.0
+        self.tick = 0
+        start = self.route.dense[0]
+        self.ego = Ego(float(start[0]), float(start[1]), self.route.heading_at(0.5))
+        self._prev_pose = (self.ego.x, self.ego.y, self.ego.yaw)
+        self.traffic = Traffic(self.town, self.table, rng_traffic, self._new_id)
+        self.peds = Pedestrians(self.town, rng_peds)
+        self.props: list[dict] = []
+        self._static_dirty = True
+        self._forced: dict[int, tuple[SignalState, float]] = {}
+        self._noise: tuple[float, float, float] = (0.0, 0.0, -1.0)
+        self.scorer = RouteScorer(spec.id, index, DenseRoute.from_polyline(self.route.dense))
+        self.progress_m = 0.0
+        self.ended: str | None = None
+        self.sensors = SensorRig(self.town, self.config.sensors, rng_sensors)
+        self._connector_runs = self._connector_marks()
+        self._next_conn = self._next_connector_of_lane()
+        self.ego_lane, self.ego_s = -1, 0.0
+        self._locate_ego()
+        self.scenarios: list[Scenario] = [build_scenario(s, i) for i, s in enumerate(spec.scenarios)]
+        for scenario in self.scenarios:
+            scenario.setup(self)
+        self._populate()
+        self.physics = Physics(self.town.buildings)
+        self._posts = self._post_boxes()
+        self._scene_static = self._static_scene()
+        self._signals = self._signal_states()
+        self._stop_target: int | None = None
+        self._stop_centres = np.array([s.trigger.mean(axis=0) for s in self.town.stop_signs]).reshape(-1, 2)
+        self._line_centres = [
+            (g.id, line) for g in self.town.signal_groups for line in g.stop_lines
+        ]
+        self.events: list[WorldEvent] = []
+
+    # -- ids and spawning ------------------------------------------------------------
+    def _new_id(self) -> int:
+        self._next_aid += 1
+        return self._next_aid
+
+    def spawn_vehicle(self, lane: int, s: float, **kwargs) -> int:
+        """Place a (scenario) vehicle; returns its traffic slot."""
+        return self.traffic.add(self._new_id(), lane, s, **kwargs)
+
+    def spawn_walker_scripted(self, path: np.ndarray, speed_mps: float, start_s: float,
+                              kind: ActorKind = ActorKind.PEDESTRIAN) -> Walker:
+        return self.peds.add_scripted(self._new_id(), path, speed_mps, start_s, kind=kind)
+
+    def add_prop(self, x: float, y: float, yaw: float, length: float, width: float,
+                 colour: tuple[float, float, float], label: str) -> int:
+        aid = self._new_id()
+        self.props.append({"id": aid, "x": x, "y": y, "yaw": yaw, "length": length, "width": width,
+                           "colour": np.array(colour, np.float32), "label": label})
+        self._static_dirty = True
+        return aid
+
+    def spot_free(self, lane: int, s: float, clearance_m: float) -> bool:
+        p = self.town.lanes[lane].position(s)
+        pts = self._all_xy()
+        return len(pts) == 0 or float(np.min(np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1]))) > clearance_m
+
+    def _all_xy(self) -> np.ndarray:
+        parts = [self.traffic.positions(), np.array([[self.ego.x, self.ego.y]])]
+        if self.peds.walkers:
+            parts.append(self.peds.states()[:, :2])
+        if self.props:
+            parts.append(np.array([[p["x"], p["y"]] for p in self.props]))
+        return np.vstack(parts)
+
+    def _populate(self) -> None:
+        traffic = self.spec.traffic
+        rng = self.traffic.rng
+        spots = self.town.parking_spots
+        if spots:
+            count = traffic.parked or int(len(spots) * self.config.parked_fraction)
+            chosen = rng.choice(len(spots), size=min(count, len(spots)), replace=False)
+            start = np.array([self.ego.x, self.ego.y])
+            for k in sorted(int(c) for c in chosen):
+                x, y, yaw = spots[k]
+                if math.hypot(x - start[0], y - start[1]) < 8.0:
+                    continue
+                slot = self.traffic.add(self._new_id(), 0, 0.0, mode=VehicleMode.PARKED, flags=FLAG_STATIC,
+                                        pose=(x, y, yaw), length=float(rng.uniform(4.2, 4.9)))
+                self.traffic.lane[slot] = -1
+        ego_xy = np.array([self.ego.x, self.ego.y])
+        for _ in range(traffic.vehicles):
+            spot = self.traffic.spawn_point(self._all_xy(), ego_xy, 30.0)
+            if spot is None:
+                break
+            lane = self.town.lanes[spot[0]]
+            self.traffic.add(self._new_id(), spot[0], spot[1], v=0.5 * lane.speed_limit_mps, background=True)
+        for _ in range(traffic.pedestrians):
+            if self.peds.add_background(self._new_id()) is None:
+                break
+
+    # -- route helpers for scenarios -------------------------------------------------
+    def _connector_marks(self) -> list[tuple[int, float, float]]:
+        lanes = self.route.dense_lane
+        s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(self.route.dense, axis=0), axis=1))))
+        runs = []
+        i = 0
+        while i < len(lanes):
+            j = i
+            while j + 1 < len(lanes) and lanes[j + 1] == lanes[i]:
+                j += 1
+            if self.town.lanes[int(lanes[i])].is_connector:
+                runs.append((int(lanes[i]), float(s[i]), float(s[j])))
+            i = j + 1
+        return runs
+
+    def _next_connector_of_lane(self) -> dict[int, int]:
+        out: dict[int, int] = {}
+        ids = self.route.lane_ids
+        for k, lane in enumerate(ids):
+            for nxt in ids[k:]:
+                if self.town.lanes[nxt].is_connector:
+                    out.setdefault(lane, nxt)
+                    break
+        return out
+
+    def route_next_connector(self, distance_m: float) -> tuple[int, float] | None:
+        """The next junction connector on the route and where it starts."""
+        for lane, d0, _ in self._connector_runs:
+            if d0 >= distance_m:
+                return lane, d0
+        return None
+
+    def route_junction_exit_after(self, distance_m: float) -> float | None:
+        """Where the route leaves the next junction (at or after ``distance_m``)."""
+        for _, _, d1 in self._connector_runs:
+            if d1 >= distance_m:
+                return d1
+        return None
+
+    def control_noise(self, steer_std: float, throttle_std: float, duration_s: float) -> None:
+        self._noise = (steer_std, throttle_std, self.t + duration_s)
+
+    def force_green(self, group: int, duration_s: float) -> None:
+        """Hold a signal group green (its junction's other phases red)."""
+        town = self.town
+        g = town.signal_groups[group]
+        until = self.t + duration_s
+        for other in town.signal_groups:
+            if other.junction_id == g.junction_id:
+                same = math.isclose(other.green_start_s, g.green_start_s)
+                self._forced[other.id] = (SignalState.GREEN if same else SignalState.RED, until)
+
+    # -- per-tick pieces ---------------------------------------------------------------
+    def _signal_states(self) -> np.ndarray:
+        states = np.array([int(g.state_at(self.t)) for g in self.town.signal_groups], dtype=np.uint8)
+        for gid, (state, until) in list(self._forced.items()):
+            if self.t < until:
+                states[gid] = int(state)
+            else:
+                del self._forced[gid]
+        return states
+
+    def _locate_ego(self) -> None:
+        found = self.town.locate(self.ego.x, self.ego.y, self.ego.yaw)
+        if found is None:
+            self.ego_lane, self.ego_s = -1, 0.0
+        else:
+            self.ego_lane, self.ego_s = found[0], found[1]
+
+    def _post_boxes(self) -> np.ndarray:
+        posts = [lamp[:2] for g in self.town.signal_groups for lamp in g.lamps]
+        posts += [s.sign[:2] for s in self.town.stop_signs]
+        if not posts:
+            return np.zeros((0, 4, 2))
+        p = np.array(posts)
+        return box_corners(p[:, 0], p[:, 1], np.zeros(len(p)), np.full(len(p), 0.3), np.full(len(p), 0.3))
+
+    def _static_scene(self) -> Scene:
+        buildings = [b for b in self.town.buildings if len(b) == 4]
+        parts = []
+        if buildings:
+            parts.append(Scene.boxes(np.array(buildings), np.full((len(buildings), 3), (0.55, 0.45, 0.4)), True))
+        if len(self._posts):
+            parts.append(Scene.boxes(self._posts, np.full((len(self._posts), 3), (0.3, 0.3, 0.3)), True))
+        if self.props:
+            corners = box_corners(
+                np.array([p["x"] for p in self.props]), np.array([p["y"] for p in self.props]),
+                np.array([p["yaw"] for p in self.props]), np.array([p["length"] for p in self.props]),
+                np.array([p["width"] for p in self.props]),
+            )
+            parts.append(Scene.boxes(corners, np.array([p["colour"] for p in self.props]), True))
+        self._static_dirty = False
+        return Scene.join(*parts) if parts else Scene.boxes(np.zeros((0, 4, 2)), np.zeros((0, 3)), True)
+
+    def _actors(self) -> dict[str, np.ndarray]:
+        """Every dynamic actor and prop as flat arrays (ego first)."""
+        tr = self.traffic
+        idx = np.flatnonzero(tr.active)
+        walkers = self.peds.walkers
+        props = self.props
+        ids = [np.array([EGO_ID]), tr.aid[idx], np.array([w.aid for w in walkers], dtype=np.int64),
+               np.array([p["id"] for p in props], dtype=np.int64)]
+        kinds = [np.array([int(ActorKind.VEHICLE)]), tr.kind[idx].astype(np.int64),
+                 np.array([int(w.kind) for w in walkers], dtype=np.int64),
+                 np.full(len(props), int(ActorKind.STATIC))]
+        def col(name_e: float, tr_arr: np.ndarray, walk: list[float], prop: list[float]) -> np.ndarray:
+            return np.concatenate(([name_e], tr_arr[idx], np.array(walk, float), np.array(prop, float)))
+        e = self.ego
+        return {
+            "ids": np.concatenate(ids),
+            "kinds": np.concatenate(kinds),
+            "x": col(e.x, tr.x, [w.x for w in walkers], [p["x"] for p in props]),
+            "y": col(e.y, tr.y, [w.y for w in walkers], [p["y"] for p in props]),
+            "yaw": col(e.yaw, tr.yaw, [w.yaw for w in walkers], [p["yaw"] for p in props]),
+            "v": col(e.v, tr.v, [w.v for w in walkers], [0.0] * len(props)),
+            "length": col(e.length, tr.length, [w.length_m for w in walkers], [p["length"] for p in props]),
+            "width": col(e.width, tr.width, [w.width_m for w in walkers], [p["width"] for p in props]),
+            "slots": idx,
+        }
+
+    def _occupancy(self) -> dict[int, list[Occupant]]:
+        tr = self.traffic
+        occ: dict[int, list[Occupant]] = {}
+        idx = np.flatnonzero(tr.active & (tr.lane >= 0))
+        for i in idx:
+            occ.setdefault(int(tr.lane[i]), []).append(
+                Occupant(int(i), float(tr.s[i]), float(tr.v[i]), float(tr.length[i]), next_lane=int(tr.path[i, 0]))
+            )
+        if self.ego_lane >= 0:
+            nxt = self._next_conn.get(self.ego_lane, -1)
+            occ.setdefault(self.ego_lane, []).append(
+                Occupant(-1, self.ego_s, self.ego.v, self.ego.length, priority=self.ego.v > 1.0, next_lane=nxt)
+            )
+        return occ
+
+    # -- the tick ----------------------------------------------------------------------
+    def step(self, control: Control) -> list[WorldEvent]:
+        """Apply ``control`` for one tick and advance everything."""
+        if self.ended is not None:
+            return []
+        self.events = []
+        dt = self.dt
+        self._apply_control(control)
+        self._locate_ego()
+        for scenario in self.scenarios:
+            if not scenario.fired and self.progress_m >= scenario.trigger_m:
+                scenario.fired = True
+                scenario.trigger(self)
+                self.events.append(WorldEvent("scenario_triggered", f"{scenario.id} triggered",
+                                              detail={"scenario": scenario.id, "type": scenario.kind.value}))
+            if scenario.fired and not scenario.done:
+                scenario.update(self)
+        if self._static_dirty:
+            self._scene_static = self._static_scene()
+        self._signals = self._signal_states()
+        actors = self._actors()
+        feet = footprints(actors["ids"], actors["x"], actors["y"], actors["yaw"], actors["v"], actors["length"], actors["width"])
+        occupancy = self._occupancy()
+        ego_xy = np.array([self.ego.x, self.ego.y])
+        if self.peds.walkers:
+            self.traffic.extra_xy = self.peds.states()[:, :2]
+        self.traffic.step(dt, self.t, feet, occupancy, self._signals, ego_xy)
+        vehicles = np.column_stack((actors["x"], actors["y"], actors["yaw"], actors["v"]))[
+            np.isin(actors["kinds"], (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))
+        ]
+        self.peds.step(dt, self.t, self._signals, vehicles)
+        actors = self._actors()
+        self.physics.sync(actors["ids"], actors["kinds"], actors["x"], actors["y"], actors["yaw"],
+                          actors["length"], actors["width"], EGO_ID)
+        contacts = self.physics.step(dt)
+        self.t += dt
+        self.tick += 1
+        self._score(contacts)
+        self._prev_pose = (self.ego.x, self.ego.y, self.ego.yaw)
+        return self.events
+
+    def _apply_control(self, control: Control) -> None:
+        e, p, dt = self.ego, EgoParams, self.dt
+        steer, throttle = control.steer, control.throttle
+        std_s, std_t, until = self._noise
+        if self.t < until:
+            steer += float(self._noise_rng.normal(0.0, std_s))
+            throttle += float(self._noise_rng.normal(0.0, std_t))
+        steer = float(np.clip(steer, -1.0, 1.0))
+        throttle = float(np.clip(throttle, 0.0, 1.0))
+        brake = float(np.clip(control.brake, 0.0, 1.0))
+        e.applied = Control(steer, throttle, brake)
+        e.delta += (steer * p.max_steer_rad - e.delta) * min(dt / p.steer_tau_s, 1.0)
+        accel = throttle * p.max_accel_mps2 * max(0.0, 1.0 - e.v / p.top_speed_mps) - brake * p.max_brake_mps2
+        accel -= p.drag_per_mps * e.v
+        if e.v <= 0.0 and accel < 0.0:
+            accel = 0.0
+        x, y, yaw, v = bicycle_step(np.array([e.x]), np.array([e.y]), np.array([e.yaw]), np.array([e.v]),
+                                    np.array([e.delta]), np.array([accel]), EGO_WHEELBASE_M, dt)
+        e.x, e.y, e.yaw, e.v = float(x[0]), float(y[0]), float(yaw[0]), float(v[0])
+
+    # -- infractions and score ---------------------------------------------------------
+    def _red_light_crossed(self) -> str | None:
+        px, py, pyaw = self._prev_pose
+        e = self.ego
+        for gid, line in self._line_centres:
+            if self._signals[gid] != int(SignalState.RED):
+                continue
+            c = line.mean(axis=0)
+            if math.hypot(c[0] - e.x, c[1] - e.y) > DISTANCE_LIGHT_M:
+                continue
+            if tail_crosses_stop_line(e.x, e.y, e.yaw, px, py, pyaw, e.length / 2, line[0], line[1]):
+                return f"light-{gid}"
+        return None
+
+    def _stop_sign_state(self) -> tuple[str | None, bool]:
+        if not len(self._stop_centres):
+            return None, False
+        e = self.ego
+        d = np.hypot(self._stop_centres[:, 0] - e.x, self._stop_centres[:, 1] - e.y)
+        near = np.flatnonzero(d < STOP_PROXIMITY_M)
+        if len(near) == 0 or self.ego_lane < 0:
+            return None, False
+        lane = self.town.lanes[self.ego_lane]
+        if abs(float(wrap_angle(lane.heading_at(self.ego_s) - e.yaw))) > math.pi / 2:
+            return None, False
+        ahead = lane.centre.position(np.linspace(self.ego_s, min(self.ego_s + 20.0, lane.length), 21))
+        probe = np.vstack(([e.x, e.y], ahead))
+        for k in near:
+            stop = self.town.stop_signs[int(k)]
+            if point_in_polygon(probe, stop.trigger).any():
+                inside = bool(point_in_polygon(np.array([[e.x, e.y]]), stop.trigger)[0])
+                return f"stop-{stop.id}", inside
+        return None, False
+
+    def _lane_flags(self) -> tuple[bool, bool]:
+        e = self.ego
+        near = self.town.index.nearby(e.x, e.y, 8.0)
+        if not near:
+            return True, False
+        lane_id, s, _off, dist = near[0]
+        lane = self.town.lanes[lane_id]
+        outside = dist > lane.width_m / 2 + OUT_OF_LANE_M
+        in_junction = any(self.town.lanes[n[0]].is_connector and n[3] < self.town.lanes[n[0]].width_m / 2 for n in near)
+        wrong = False
+        if not in_junction and not lane.is_connector and dist < lane.width_m / 2:
+            wrong = abs(float(wrap_angle(lane.heading_at(s) - e.yaw))) > WRONG_WAY_RAD
+        return outside, wrong
+
+    def _score(self, contacts: list) -> None:
+        outside, wrong = self._lane_flags()
+        stop_id, in_stop = self._stop_sign_state()
+        sample = TickSample(
+            sim_time_s=self.t,
+            x_m=self.ego.x,
+            y_m=self.ego.y,
+            yaw_rad=self.ego.yaw,
+            speed_mps=self.ego.v,
+            outside_driving_lanes=outside,
+            wrong_lane=wrong,
+            collisions=[(c.other_id, c.other_kind, c.label) for c in contacts],
+            red_light_crossed=self._red_light_crossed(),
+            targeted_stop_id=stop_id,
+            in_stop_trigger=in_stop,
+        )
+        before = len(self.scorer.infractions)
+        status = self.scorer.update(sample)
+        self.progress_m = self.scorer.progress_m
+        for inf in self.scorer.infractions[before:]:
+            self.events.append(WorldEvent("infraction", inf.message, infraction=str(inf.kind), x_m=inf.x_m, y_m=inf.y_m))
+        if status is not None:
+            self.ended = status
+            self.events.append(WorldEvent("route_ended", status))
+
+    # -- outputs -----------------------------------------------------------------------
+    def dynamic_scene(self, actors: dict[str, np.ndarray]) -> Scene:
+        keep = actors["ids"] != EGO_ID
+        keep &= actors["kinds"] != int(ActorKind.STATIC)
+        corners = box_corners(actors["x"][keep], actors["y"][keep], actors["yaw"][keep],
+                              actors["length"][keep], actors["width"][keep])
+        colours = self._actor_colours(actors)[keep]
+        return Scene.boxes(corners, colours, False)
+
+    def _actor_colours(self, actors: dict[str, np.ndarray]) -> np.ndarray:
+        tr = self.traffic
+        parts = [np.zeros((1, 3), np.float32), tr.colour[actors["slots"]]]
+        if self.peds.walkers:
+            parts.append(np.array([w.colour for w in self.peds.walkers], np.float32))
+        if self.props:
+            parts.append(np.array([p["colour"] for p in self.props], np.float32))
+        return np.vstack(parts)
+
+    def read_sensors(self) -> SensorReading:
+        """The ego's sensors now (advances the LiDAR history)."""
+        actors = self._actors()
+        scene = Scene.join(self._scene_static, self.dynamic_scene(actors))
+        e = self.ego
+        bev = self.sensors.bev(e.x, e.y, e.yaw, scene)
+        cams = self.sensors.cameras(e.x, e.y, e.yaw, scene, self._signals)
+        return SensorReading(bev=bev, cameras=cams, speed_mps=e.v, gnss=self.sensors.gnss(e.x, e.y, e.yaw))
+
+    def truth(self) -> TruthState:
+        actors = self._actors()
+        keep = actors["ids"] != EGO_ID
+        tr = self.traffic
+        slots = actors["slots"]
+        n_walk = len(self.peds.walkers)
+        n_prop = len(self.props)
+        lanes = np.concatenate((tr.lane[slots], np.full(n_walk + n_prop, -1))).astype(np.int32)
+        flags = np.concatenate((tr.flags[slots], np.zeros(n_walk), np.full(n_prop, FLAG_STATIC))).astype(np.uint8)
+        next_lanes = np.concatenate((tr.path[slots, 0], np.full(n_walk + n_prop, -1))).astype(np.int32)
+        states = np.column_stack(
+            (actors["x"], actors["y"], actors["yaw"], actors["v"], actors["length"], actors["width"])
+        )[keep].astype(np.float32)
+        return TruthState(
+            ids=actors["ids"][keep].astype(np.int32),
+            kinds=actors["kinds"][keep].astype(np.uint8),
+            states=states,
+            lanes=lanes,
+            flags=flags,
+            next_lanes=next_lanes,
+            signal_states=self._signals.copy(),
+            ego_lane=self.ego_lane,
+        )
