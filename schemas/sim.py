@@ -156,12 +156,23 @@ class WorldTruth(Stamped):
     actor_lanes: NDArray("int32", (None,)) = Field(
         description="lane id of each actor, -1 when off the lane graph"
     )
+    actor_lane_s: NDArray("float32", (None,)) = Field(
+        description="arc length of each actor along its lane [m]"
+    )
+    actor_next_lanes: NDArray("int32", (None,)) = Field(
+        description="lane each vehicle takes next (its junction connector), -1 if none"
+    )
+    actor_flags: NDArray("uint8", (None,)) = Field(
+        description="bit set: 1 static (parked, broken down, prop), 2 hazard lights, "
+        "4 ignores signals, 8 holds right of way into its next junction"
+    )
     signal_states: NDArray("uint8", (None,)) = Field(
         description="SignalState code per signal group, indexed by group id"
     )
     route_lane_ids: NDArray("int32", (None,)) = Field(
         description="lanes the route drives through, in order"
     )
+    ego_lane_s: float = Field(default=0.0, description="ego arc length on its lane [m]")
     route_progress_m: float = Field(ge=0.0)
     route_length_m: float = Field(ge=0.0)
     scenarios_active: list[str] = Field(default_factory=list)
@@ -254,6 +265,13 @@ class LaneData(Message):
     right_same_direction: bool = False
     left_marking: LaneMarking = LaneMarking.NONE
     right_marking: LaneMarking = LaneMarking.NONE
+    index: int = Field(default=0, ge=0, description="0 = rightmost of its direction")
+    from_node: str = ""
+    to_node: str = ""
+    stop_s_m: float | None = Field(
+        default=None, description="where to stop before the junction at the lane end"
+    )
+    curve_speed_mps: float = Field(default=99.0, gt=0.0)
 
 
 class JunctionData(Message):
@@ -271,6 +289,9 @@ class JunctionData(Message):
     )
     conflict_s_m: NDArray("float32", (None, 4)) = Field(
         description="overlap interval on each: a_start, a_end, b_start, b_end"
+    )
+    major_road_ids: list[int] = Field(
+        default_factory=list, description="roads with priority here"
     )
 
 
@@ -304,6 +325,9 @@ class StopSignData(Message):
     junction_id: int
     stop_line_m: NDArray("float32", (2, 2))
     sign_m: NDArray("float32", (3,)) = Field(description="x, y, facing yaw")
+    trigger_m: NDArray("float32", (None, 2)) = Field(
+        description="area in which a vehicle counts as at the stop"
+    )
 
 
 class CrosswalkData(Message):
@@ -312,7 +336,9 @@ class CrosswalkData(Message):
     SCHEMA = "CrosswalkData"
 
     id: int = Field(ge=0)
+    road_id: int = -1
     polygon_m: NDArray("float32", (None, 2))
+    ends_m: NDArray("float32", (2, 2)) = Field(description="the two kerb ends")
     lane_ids: list[int]
 
 
@@ -348,6 +374,9 @@ class MapData(Message):
     crosswalks: list[CrosswalkData]
     sidewalks: list[PolygonData]
     buildings: list[PolygonData]
+    nodes: dict[str, list[float]] = Field(
+        default_factory=dict, description="road-graph node positions: x, y"
+    )
 
 
 class AdminOp(WireEnum):

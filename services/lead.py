@@ -1,40 +1,53 @@
 """``lead``: the one command of the stack.
 
-Each subcommand is a service or tool; ``python -m services.<name>`` runs
-the same code. Only working subcommands are registered here.
+``lead <command> [args]`` runs that command's own ``main`` with the rest
+of the arguments; ``python -m services.<name>`` runs the same code. Only
+working commands are registered here.
 """
 
 from __future__ import annotations
 
-import argparse
+import importlib
 import sys
+from collections.abc import Callable
 
-from services.common import router
+__all__ = ["COMMANDS", "main"]
 
-__all__ = ["main"]
+COMMANDS: dict[str, tuple[str, str]] = {
+    "router": ("services.common.router", "run a Zenoh router (one per host)"),
+    "sim": ("services.sim.main", "run the world service; `lead sim render` draws a town"),
+    "expert": ("services.sim.expert_main", "drive routes with the privileged expert"),
+    "eval": ("services.eval.main", "drive every route of a file and score it like Leaderboard 1.0"),
+}
+"""Command -> (module with ``main(argv)``, one-line help)."""
 
-_SUBCOMMANDS = (router,)
 
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="lead",
-        description="LeAD on Zenoh: an end-to-end planner and an LLM driving together.",
-    )
-    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module in _SUBCOMMANDS:
-        module.add_parser(subparsers)
-    return parser
+def _usage() -> str:
+    lines = [
+        "usage: lead COMMAND [ARGS...]",
+        "",
+        "LeAD on Zenoh: an end-to-end planner and an LLM driving together.",
+        "",
+        "commands:",
+    ]
+    width = max(len(name) for name in COMMANDS)
+    lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
+    lines += ["", "`lead COMMAND --help` describes each command."]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    handler = getattr(args, "handler", None)
-    if handler is None:
-        parser.print_help(sys.stderr)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage(), file=sys.stdout if argv else sys.stderr)
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"lead: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    return int(handler(args) or 0)
+    module = importlib.import_module(COMMANDS[name][0])
+    entry: Callable[[list[str]], int] = module.main
+    return int(entry(rest) or 0)
 
 
 if __name__ == "__main__":

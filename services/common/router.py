@@ -20,7 +20,7 @@ from services.common.log import get_logger
 from services.common.zenoh_bus import describe, open_session
 from services.common.zenoh_settings import ZenohSettings
 
-__all__ = ["add_parser", "main"]
+__all__ = ["main"]
 
 _log = get_logger(__name__)
 
@@ -78,12 +78,6 @@ def _serve(args: argparse.Namespace, shutdown: Shutdown) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     return run_main("router", args, _serve)
-
-
-def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    parser = subparsers.add_parser("router", help="run a Zenoh router (one per host)")
-    build_parser(parser)
-    parser.set_defaults(handler=lambda args: run_main("router", args, _serve))
 
 
 if __name__ == "__main__":

@@ -55,7 +55,7 @@ class Piece:
 class PlannedRoute:
     """Everything the world needs about one route."""
 
-    spec: RouteSpec
+    spec: RouteSpec | None
     pieces: list[Piece]
     dense: np.ndarray
     """(M, 2) points at most 1 m apart."""
@@ -175,7 +175,47 @@ def _road_pieces(town: Town, lanes: list[int], entry: int, exit_k: int, s0: floa
     return out
 
 
-def _assemble(town: Town, spec: RouteSpec, pieces: list[Piece]) -> PlannedRoute:
+def pieces_from_lanes(town: Town, lane_ids: list[int], start_s_m: float = 0.0) -> list[Piece]:
+    """Pieces that drive a lane sequence (as in ``PlannedRoute.lane_ids``):
+    successive lanes follow each other, or are same-direction neighbours,
+    which becomes a lane change placed as :func:`plan_route` places them."""
+    pieces: list[Piece] = []
+    i, s0 = 0, start_s_m
+    while i < len(lane_ids):
+        j = i
+        while j + 1 < len(lane_ids):
+            here = town.lanes[lane_ids[j]]
+            nxt = lane_ids[j + 1]
+            side = (here.left_id == nxt and here.left_same_direction) or (
+                here.right_id == nxt and here.right_same_direction
+            )
+            if not side:
+                break
+            j += 1
+        first = town.lanes[lane_ids[i]]
+        if j == i:
+            pieces.append(Piece(first.id, s0, first.length))
+        else:
+            last = town.lanes[lane_ids[j]]
+            end = last.length - 15.0
+            start = max(end - (j - i) * LANE_CHANGE_M, s0 + 1.0)
+            pieces.append(Piece(first.id, s0, start))
+            s = start
+            for k in range(i, j):
+                pieces.append(Piece(lane_ids[k], s, s + LANE_CHANGE_M, to_lane_id=lane_ids[k + 1]))
+                s += LANE_CHANGE_M
+            pieces.append(Piece(last.id, min(s, last.length), last.length))
+        i, s0 = j + 1, 0.0
+    return [p for p in pieces if p.s_end_m - p.s_start_m > 0.05]
+
+
+def dense_path(town: Town, pieces: list[Piece]) -> tuple[np.ndarray, np.ndarray]:
+    """Points at most 1 m apart along ``pieces``, and the lane under each."""
+    route = _assemble(town, None, pieces)
+    return route.dense, route.dense_lane
+
+
+def _assemble(town: Town, spec: RouteSpec | None, pieces: list[Piece]) -> PlannedRoute:
     chunks, chunk_lanes = [], []
     plan: list[tuple[np.ndarray, NavCommand]] = []
     for piece in pieces:

@@ -601,14 +601,16 @@ class _Builder:
         for i, (angle, side, p) in enumerate(ends):
             if side != -1:
                 continue
-            # right side of this road meets the left side of the next road ccw
-            for j in range(1, len(ends)):
-                a2, s2, q = ends[(i + j) % len(ends)]
-                if s2 == 1:
-                    if abs(float(wrap_angle(a2 - angle))) > 0.1:
-                        self.walk.append(np.vstack((p, q)))
-                        self.sidewalks.append(self._corner_patch(p, q, junction.centre))
-                    break
+            # looking out along this road, its right kerb meets the left kerb
+            # of the next road clockwise
+            others = [e for e in ends if abs(float(wrap_angle(e[0] - angle))) > 0.1]
+            if not others:
+                continue
+            nearest = min(others, key=lambda e: (angle - e[0]) % (2 * math.pi))
+            for a2, s2, q in others:
+                if s2 == 1 and abs(float(wrap_angle(a2 - nearest[0]))) < 0.1:
+                    self.walk.append(np.vstack((p, q)))
+                    self.sidewalks.append(self._corner_patch(p, q, junction.centre))
 
     @staticmethod
     def _corner_patch(p: np.ndarray, q: np.ndarray, centre: np.ndarray) -> np.ndarray:

@@ -111,10 +111,12 @@ class TruthState:
     kinds: np.ndarray
     states: np.ndarray
     lanes: np.ndarray
+    lane_s: np.ndarray
     flags: np.ndarray
     next_lanes: np.ndarray
     signal_states: np.ndarray
     ego_lane: int
+    ego_lane_s: float
 
 
 class World:
@@ -530,6 +532,7 @@ class World:
         n_walk = len(self.peds.walkers)
         n_prop = len(self.props)
         lanes = np.concatenate((tr.lane[slots], np.full(n_walk + n_prop, -1))).astype(np.int32)
+        lane_s = np.concatenate((tr.s[slots], np.zeros(n_walk + n_prop))).astype(np.float32)
         flags = np.concatenate((tr.flags[slots], np.zeros(n_walk), np.full(n_prop, FLAG_STATIC))).astype(np.uint8)
         next_lanes = np.concatenate((tr.path[slots, 0], np.full(n_walk + n_prop, -1))).astype(np.int32)
         states = np.column_stack(
@@ -540,8 +543,10 @@ class World:
             kinds=actors["kinds"][keep].astype(np.uint8),
             states=states,
             lanes=lanes,
+            lane_s=lane_s,
             flags=flags,
             next_lanes=next_lanes,
             signal_states=self._signals.copy(),
             ego_lane=self.ego_lane,
+            ego_lane_s=self.ego_s,
         )

@@ -1,0 +1,1 @@
+"""Evaluation: drive route files on the stack and score them (``lead eval``)."""

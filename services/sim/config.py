@@ -1,0 +1,62 @@
+"""Settings of the world service (defaults here only; YAML and --set override)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from services.common.config import ServiceConfig
+from services.sim.world.sensors import SensorSpec
+from services.sim.world.world import WorldConfig
+
+__all__ = ["SimConfig"]
+
+
+class SensorSettings(ServiceConfig):
+    """Sensor layout and noise (see services/sim/world/sensors.py)."""
+
+    lidar_rays: int = Field(default=540, ge=90, le=4096)
+    lidar_range_m: float = Field(default=40.0, gt=5.0)
+    lidar_noise_m: float = Field(default=0.03, ge=0.0)
+    lidar_dropout: float = Field(default=0.02, ge=0.0, lt=1.0)
+    history_ticks: int = Field(default=10, ge=1, le=100)
+    camera_px: int = Field(default=128, ge=16, le=1024)
+    gnss_noise_m: float = Field(default=0.3, ge=0.0)
+    compass_noise_rad: float = Field(default=0.01, ge=0.0)
+
+    def spec(self) -> SensorSpec:
+        return SensorSpec(
+            lidar_rays=self.lidar_rays,
+            lidar_range_m=self.lidar_range_m,
+            lidar_noise_m=self.lidar_noise_m,
+            lidar_dropout=self.lidar_dropout,
+            history_ticks=self.history_ticks,
+            camera_px=self.camera_px,
+            gnss_noise_m=self.gnss_noise_m,
+            compass_noise_rad=self.compass_noise_rad,
+        )
+
+
+class SimConfig(ServiceConfig):
+    """The world service."""
+
+    dt_s: float = Field(default=0.05, gt=0.0, le=0.2, description="tick length [s]")
+    control_timeout_s: float = Field(
+        default=2.0, gt=0.0, description="lockstep: wall time to wait for ControlCommand(k)"
+    )
+    max_late_in_a_row: int = Field(
+        default=50, ge=1, description="lockstep: end the route after this many missed ticks"
+    )
+    watchdog_s: float = Field(
+        default=0.25, gt=0.0, description="realtime: brake when no command is this fresh"
+    )
+    agent_wait_s: float = Field(
+        default=30.0, ge=0.0, description="at start, wait this long for a sensors/truth subscriber"
+    )
+    trace_every_ticks: int = Field(default=10, ge=1, description="trace sampling in results")
+    parked_fraction: float = Field(default=0.35, ge=0.0, le=1.0)
+    sensors: SensorSettings = Field(default_factory=SensorSettings)
+
+    def world(self) -> WorldConfig:
+        return WorldConfig(dt_s=self.dt_s, sensors=self.sensors.spec(), parked_fraction=self.parked_fraction)
+
+

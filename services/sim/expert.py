@@ -1,0 +1,456 @@
+"""The privileged expert driver: the score upper bound and the teacher.
+
+It reads ``sim/truth`` (every actor's pose, lane, intention, signal states)
+and the HD map, and drives the route the way a careful human would:
+
+1. follow the route's lanes (pure pursuit on a look-ahead point),
+2. keep its distance to anything in its path, including cars about to
+   cross it (IDM on a swept corridor with predicted footprints),
+3. stop for red and yellow lights it can stop for, stop fully at stop
+   signs (Leaderboard 1.0 needs speed < 0.1 m/s),
+4. enter a junction only when no car that is inside it, holds right of
+   way, or is about to arrive will be in a conflict zone while it passes,
+   and its exit has room,
+5. pass a static blocker (broken-down or double-parked car, construction
+   zone) through a free same-direction lane, or through the opposite lane
+   when the oncoming lane is clear for the time the pass needs,
+6. slow down near pedestrians at the kerb.
+
+Everything is a pure function of the truth message; ``lead expert``
+(``expert_main.py``) is the process around it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.sim import ActorKind, SignalState, WorldTruth
+from services.sim.world.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
+from services.sim.world.geometry import cumulative_length, wrap_angle
+from services.sim.world.kinematics import (
+    EGO_WHEELBASE_M,
+    EgoParams,
+    idm_accel,
+    pure_pursuit_steer,
+    time_to_cover,
+)
+from services.sim.world.lanes import LaneTable
+from services.sim.world.road import Town
+from services.sim.world.route import dense_path, pieces_from_lanes
+from services.sim.world.traffic import FLAG_GRANTED, FLAG_STATIC
+from services.sim.world.world import Control
+
+__all__ = ["Expert", "ExpertConfig", "ExpertDebug"]
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Driving style of the expert."""
+
+    speed_factor: float = 0.95
+    """Share of the speed limit it aims for."""
+    headway_s: float = 1.3
+    jam_m: float = 3.0
+    """Bumper gap kept when stopped behind something [m]."""
+    comfort_accel_mps2: float = 2.5
+    comfort_decel_mps2: float = 3.5
+    corridor_margin_m: float = 0.35
+    """Added to its half width when sweeping its path [m]."""
+    stop_wait_s: float = 1.2
+    """Time stood at a stop line before going."""
+    pass_speed_mps: float = 5.0
+    """Speed while passing a blocker."""
+    pass_gap_s: float = 4.0
+    """Extra time the oncoming lane must stay clear beyond the pass itself."""
+    kerb_speed_mps: float = 6.0
+    """Speed cap with a pedestrian within 3.5 m of the path."""
+    max_speed_mps: float = 20.0
+
+
+@dataclass
+class ExpertDebug:
+    """Why the expert did what it did (for logs and tests)."""
+
+    target_speed_mps: float = 0.0
+    accel_mps2: float = 0.0
+    reason: str = ""
+    blocker: int = -1
+    passing: bool = False
+
+
+@dataclass
+class _Pass:
+    start_s: float
+    end_s: float
+    offset_m: float
+    obstacle_ids: set[int] = field(default_factory=set)
+
+
+class Expert:
+    """Rule-based privileged driver for one town."""
+
+    def __init__(self, town: Town, config: ExpertConfig | None = None) -> None:
+        self.town = town
+        self.cfg = config or ExpertConfig()
+        self.table = LaneTable(town)
+        self.route_key: tuple[str, tuple[int, ...]] | None = None
+        self.debug = ExpertDebug()
+
+    # -- route ---------------------------------------------------------------
+    def _reset(self, truth: WorldTruth) -> None:
+        lanes = [int(x) for x in truth.route_lane_ids]
+        first = self.town.lanes[lanes[0]]
+        start_s, _ = first.centre.project(truth.ego.x_m, truth.ego.y_m)
+        pieces = pieces_from_lanes(self.town, lanes, max(start_s - 5.0, 0.0))
+        pts, lane_of = dense_path(self.town, pieces)
+        self.path = pts
+        self.path_lane = lane_of
+        self.path_s = cumulative_length(pts)
+        d = np.gradient(pts, axis=0)
+        self.path_heading = np.arctan2(d[:, 1], d[:, 0])
+        self.offset = np.zeros(len(pts))
+        self.idx = 0
+        self.pass_plan: _Pass | None = None
+        self.stopped_at: dict[int, float] = {}
+        self.route_key = (truth.route_id, tuple(lanes))
+
+    def _locate(self, x: float, y: float) -> None:
+        lo = max(self.idx - 5, 0)
+        hi = min(self.idx + 80, len(self.path))
+        d = np.hypot(self.path[lo:hi, 0] - x, self.path[lo:hi, 1] - y)
+        self.idx = lo + int(np.argmin(d))
+
+    def _path_points(self, ds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Points (with the pass offset) ``ds`` ahead of the ego's path position."""
+        s = np.clip(self.path_s[self.idx] + ds, 0.0, self.path_s[-1])
+        x = np.interp(s, self.path_s, self.path[:, 0])
+        y = np.interp(s, self.path_s, self.path[:, 1])
+        h = np.interp(s, self.path_s, np.unwrap(self.path_heading))
+        off = np.interp(s, self.path_s, self.offset)
+        x = x - np.sin(h) * off
+        y = y + np.cos(h) * off
+        return np.column_stack((x, y)), h, s
+
+    # -- the tick ------------------------------------------------------------
+    def act(self, truth: WorldTruth) -> Control:
+        """The control for this truth message."""
+        key = (truth.route_id, tuple(int(x) for x in truth.route_lane_ids))
+        if self.route_key != key:
+            self._reset(truth)
+        ego = truth.ego
+        self._locate(ego.x_m, ego.y_m)
+        v = ego.speed_mps
+        t = truth.sim_time_s
+        q = SAMPLE_Q_M
+        samples, sample_h, sample_s = self._path_points(q)
+        feet = self._footprints(truth)
+        ids = np.asarray(truth.actor_ids)
+        flags = np.asarray(truth.actor_flags)
+        static_ids = set(ids[(flags & FLAG_STATIC) != 0].tolist())
+        ignore = None
+        if self.pass_plan is not None and self.pass_plan.obstacle_ids:
+            ignore = np.isin(feet.owner, list(self.pass_plan.obstacle_ids))[None, :]
+        hits = path_hits(
+            np.array([[ego.x_m, ego.y_m]]), np.array([ego.yaw_rad]), np.array([1]),
+            samples[None], sample_h[None], np.array([ego.width_m / 2 + self.cfg.corridor_margin_m]),
+            feet, q, ignore=ignore, speed=np.array([v]),
+        )
+        gap = float(hits.q_m[0] - ego.length_m / 2)
+        lead_v = max(float(hits.speed_along_mps[0]), 0.0)
+        blocker = int(hits.owner[0])
+        reason = "free"
+        if math.isfinite(gap):
+            reason = f"following {blocker}"
+        # pass a static blocker
+        if self.pass_plan is None and blocker in static_ids and gap < 30.0 and v < 6.0:
+            self._plan_pass(truth, feet, blocker, static_ids)
+        if self.pass_plan is not None and self.path_s[self.idx] > self.pass_plan.end_s + 5.0:
+            self.pass_plan = None
+            self.offset[:] = 0.0
+        # speed target from limits and curves ahead
+        lanes_k = self.path_lane[np.clip(np.searchsorted(self.path_s, sample_s), 0, len(self.path_s) - 1)]
+        caps = np.minimum(self.table.speed_cap[lanes_k] * self.cfg.speed_factor, self.cfg.max_speed_mps)
+        if self.pass_plan is not None:
+            caps = np.minimum(caps, self.cfg.pass_speed_mps)
+        reach = np.sqrt(caps**2 + 2.0 * 2.0 * np.maximum(q - 3.0, 0.0))
+        v0 = float(min(reach.min(), caps[0]))
+        if self._pedestrian_near(truth, samples):
+            v0 = min(v0, self.cfg.kerb_speed_mps)
+        # junction gate and signals
+        stop_gap, why = self._gate(truth, t)
+        jam = self.cfg.jam_m
+        if stop_gap < gap:
+            gap, lead_v, jam, reason = stop_gap, 0.0, 0.5, why
+        acc = float(
+            idm_accel(np.array([v]), np.array([v0]), np.array([gap]), np.array([v - lead_v]),
+                      self.cfg.comfort_accel_mps2, self.cfg.comfort_decel_mps2, self.cfg.headway_s, jam)[0]
+        )
+        if gap < 0.5 and v < 0.5:
+            acc = min(acc, -2.0)
+        # lateral: pure pursuit on the (offset) path
+        ld = float(np.clip(3.0 + 0.45 * v, 4.0, 11.0))
+        target, _, _ = self._path_points(np.array([ld]))
+        delta = float(pure_pursuit_steer(np.array([ego.x_m]), np.array([ego.y_m]), np.array([ego.yaw_rad]),
+                                         target, EGO_WHEELBASE_M, EgoParams.max_steer_rad)[0])
+        steer = float(np.clip(delta / EgoParams.max_steer_rad, -1.0, 1.0))
+        self.debug = ExpertDebug(v0, acc, reason, blocker, self.pass_plan is not None)
+        return self._actuate(acc, v, steer)
+
+    @staticmethod
+    def _actuate(acc: float, v: float, steer: float) -> Control:
+        p = EgoParams
+        if acc >= 0.0:
+            need = acc + p.drag_per_mps * v
+            power = p.max_accel_mps2 * max(1e-3, 1.0 - v / p.top_speed_mps)
+            return Control(steer=steer, throttle=float(np.clip(need / power, 0.0, 1.0)), brake=0.0)
+        brake = float(np.clip((-acc - p.drag_per_mps * v) / p.max_brake_mps2, 0.0, 1.0))
+        if v < 0.3:
+            brake = max(brake, 0.6)
+        return Control(steer=steer, throttle=0.0, brake=brake)
+
+    # -- perception from truth -------------------------------------------------
+    def _footprints(self, truth: WorldTruth) -> Footprints:
+        st = np.asarray(truth.actor_states, dtype=np.float64)
+        ids = np.asarray(truth.actor_ids, dtype=np.int64)
+        now = footprints(ids, st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4], st[:, 5])
+        lanes = np.asarray(truth.actor_lanes, dtype=np.int64)
+        moving = (st[:, 3] > 0.5) if len(st) else np.zeros(0, bool)
+        on_lane = moving & (lanes >= 0)
+        off_lane = moving & (lanes < 0)
+        parts = [now]
+        s0 = np.asarray(truth.actor_lane_s, dtype=np.float64)
+        nxt = np.asarray(truth.actor_next_lanes, dtype=np.int64)
+        for horizon in (1.0, 2.0):
+            if on_lane.any():
+                lane = lanes[on_lane]
+                s = s0[on_lane] + st[on_lane, 3] * horizon
+                length = self.table.length[lane]
+                over = (s > length) & (nxt[on_lane] >= 0)
+                lane = np.where(over, nxt[on_lane], lane)
+                s = np.where(over, s - length, s)
+                p, h = self.table.pose(np.maximum(lane, 0), s)
+                f = footprints(ids[on_lane], p[:, 0], p[:, 1], h, st[on_lane, 3], st[on_lane, 4], st[on_lane, 5])
+                f.time_s = np.full(len(f.radii), horizon)
+                parts.append(f)
+            if off_lane.any():
+                x = st[off_lane, 0] + np.cos(st[off_lane, 2]) * st[off_lane, 3] * horizon
+                y = st[off_lane, 1] + np.sin(st[off_lane, 2]) * st[off_lane, 3] * horizon
+                f = footprints(ids[off_lane], x, y, st[off_lane, 2], st[off_lane, 3], st[off_lane, 4], st[off_lane, 5])
+                f.time_s = np.full(len(f.radii), horizon)
+                parts.append(f)
+        return Footprints.join(*parts)
+
+    def _pedestrian_near(self, truth: WorldTruth, samples: np.ndarray) -> bool:
+        kinds = np.asarray(truth.actor_kinds)
+        peds = np.asarray(truth.actor_states)[kinds == int(ActorKind.PEDESTRIAN)]
+        if len(peds) == 0:
+            return False
+        near = samples[:12]
+        d = np.hypot(near[:, None, 0] - peds[None, :, 0], near[:, None, 1] - peds[None, :, 1])
+        return bool((d < 3.5).any())
+
+    # -- junctions ---------------------------------------------------------------
+    def _next_junction(self) -> tuple[int, int, float] | None:
+        """(approach lane, connector, distance to its stop line) ahead on the path."""
+        i = self.idx
+        here = int(self.path_lane[i])
+        lane = self.town.lanes[here]
+        if lane.is_connector:
+            return None
+        j = i
+        n = len(self.path_lane)
+        while j < n and not self.town.lanes[int(self.path_lane[j])].is_connector:
+            j += 1
+            if self.path_s[min(j, n - 1)] - self.path_s[i] > 80.0:
+                return None
+        if j >= n:
+            return None
+        conn = int(self.path_lane[j])
+        approach = self.town.lanes[conn].predecessors[0]
+        a = self.town.lanes[approach]
+        stop_s = a.stop_s_m if a.stop_s_m is not None else a.length
+        entry = self.path_s[j] - (a.length - stop_s)
+        return approach, conn, float(entry - self.path_s[i])
+
+    def _gate(self, truth: WorldTruth, t: float) -> tuple[float, str]:
+        """Gap to a stop at the next junction entry (inf: go) and why."""
+        nxt = self._next_junction()
+        if nxt is None:
+            return math.inf, ""
+        approach, conn, dist = nxt
+        ego = truth.ego
+        front = dist - ego.length_m / 2
+        v = ego.speed_mps
+        if front > v * v / (2 * 2.0) + 15.0:
+            return math.inf, ""
+        town = self.town
+        group = town.signal_of_lane.get(approach)
+        if group is not None:
+            state = int(truth.signal_states[group])
+            if state == int(SignalState.RED) and front > -0.5:
+                return max(front, 0.0), "red light"
+            if state == int(SignalState.YELLOW) and front > v * v / (2 * 3.5) + 1.0:
+                return max(front, 0.0), "yellow light"
+        if approach in town.stop_of_lane:
+            stopped = self.stopped_at.get(approach)
+            if stopped is None:
+                if v < 0.05 and front < 3.5:
+                    self.stopped_at[approach] = t
+                if front > -1.0:
+                    return max(front, 0.0), "stop sign"
+            elif t - stopped < self.cfg.stop_wait_s:
+                return max(front, 0.0), "stop sign wait"
+        if front < -1.0:
+            return math.inf, ""  # already committed into the junction
+        if not self._may_enter(truth, approach, conn, max(front, 0.0)):
+            return max(front, 0.0), "yield"
+        return math.inf, ""
+
+    def _may_enter(self, truth: WorldTruth, approach: int, conn_id: int, front: float) -> bool:
+        town = self.town
+        conn = town.lanes[conn_id]
+        junction = town.junctions[conn.junction_id]
+        lanes = np.asarray(truth.actor_lanes)
+        s_all = np.asarray(truth.actor_lane_s)
+        st = np.asarray(truth.actor_states)
+        nxt = np.asarray(truth.actor_next_lanes)
+        flags = np.asarray(truth.actor_flags)
+        v = truth.ego.speed_mps
+        half = truth.ego.length_m / 2
+        v_conn = min(conn.curve_speed_mps, conn.speed_limit_mps) * 0.9
+        a = town.lanes[approach]
+        to_conn = front + (a.length - (a.stop_s_m if a.stop_s_m is not None else a.length))
+        exit_lane = conn.successors[0]
+        on_exit = np.flatnonzero(lanes == exit_lane)
+        for k in on_exit:
+            if s_all[k] - st[k, 4] / 2 < truth.ego.length_m + 4.0 and st[k, 3] < 2.0:
+                return False
+        for k in np.flatnonzero(lanes == conn_id):
+            if st[k, 3] < 1.0:
+                return False
+        for conflict in junction.conflicts_of(conn_id):
+            other = conflict.other(conn_id)
+            a0, a1 = conflict.interval(conn_id)
+            b0, b1 = conflict.interval(other)
+            t_in = time_to_cover(to_conn + a0 - half - 1.0, v, v_conn)
+            t_out = time_to_cover(to_conn + a1 + half + 1.0, v, v_conn)
+            for k in np.flatnonzero(lanes == other):
+                length = st[k, 4]
+                if s_all[k] - length / 2 > b1 + 0.5:
+                    continue
+                if s_all[k] + length / 2 > b0 - 1.0:
+                    return False
+                eta = (b0 - s_all[k] - length / 2) / max(st[k, 3], 0.5)
+                if eta < t_out + 1.5:
+                    return False
+            preds = town.lanes[other].predecessors
+            for k in np.flatnonzero(np.isin(lanes, preds) & (nxt == other)):
+                pred = town.lanes[int(lanes[k])]
+                remaining = pred.length - s_all[k] - st[k, 4] / 2
+                speed = max(st[k, 3], 1.0)
+                t_other_in = (remaining + b0) / speed
+                t_other_out = (remaining + b1 + st[k, 4]) / speed
+                granted = bool(flags[k] & FLAG_GRANTED)
+                group = town.signal_of_lane.get(int(lanes[k]))
+                red = group is not None and int(truth.signal_states[group]) == int(SignalState.RED)
+                fast = st[k, 3] > 3.0 and not red and t_other_in < 4.0
+                if not (granted or fast):
+                    continue
+                if t_other_in < t_out + 1.5 and t_in < t_other_out + 1.5:
+                    return False
+        return True
+
+    # -- passing a blocker -------------------------------------------------------
+    def _plan_pass(self, truth: WorldTruth, feet: Footprints, blocker: int, static_ids: set[int]) -> None:
+        """Plan a lateral detour around a static cluster if a lane is free for it."""
+        lane_id = int(self.path_lane[self.idx])
+        lane = self.town.lanes[lane_id]
+        if lane.is_connector:
+            return
+        current = feet.time_s == 0 if feet.time_s is not None else np.ones(len(feet.radii), bool)
+        statics = current & np.isin(feet.owner, list(static_ids))
+        centres = feet.centres[statics]
+        owners = feet.owner[statics]
+        if len(centres) == 0:
+            return
+        # path s of each static circle near the path
+        d = np.hypot(self.path[None, :, 0] - centres[:, None, 0], self.path[None, :, 1] - centres[:, None, 1])
+        nearest = np.argmin(d, axis=1)
+        close = d[np.arange(len(centres)), nearest] < lane.width_m / 2 + 1.2
+        s_obs = self.path_s[nearest]
+        here = self.path_s[self.idx]
+        block_s = s_obs[(owners == blocker) & close]
+        if len(block_s) == 0:
+            return
+        lo, hi = float(block_s.min()), float(block_s.max())
+        cluster = set(owners[(owners == blocker)].tolist())
+        # grow the cluster with statics following closely along the path
+        changed = True
+        while changed:
+            changed = False
+            for k in np.flatnonzero(close & (s_obs > lo - 8.0) & (s_obs < hi + 8.0)):
+                if int(owners[k]) not in cluster or s_obs[k] < lo or s_obs[k] > hi:
+                    cluster.add(int(owners[k]))
+                    lo, hi = min(lo, float(s_obs[k])), max(hi, float(s_obs[k]))
+                    changed = True
+        start = max(here + 2.0, lo - 14.0)
+        end = hi + 12.0
+        for side, target, same in ((1.0, lane.left_id, lane.left_same_direction),
+                                   (-1.0, lane.right_id, lane.right_same_direction)):
+            if target < 0:
+                continue
+            if not same and side < 0:
+                continue
+            offset = side * (lane.width_m if same else lane.width_m * 0.95)
+            if not self._pass_clear(truth, target, same, start, end):
+                continue
+            ramp = 10.0
+            s = self.path_s
+            rise = np.clip((s - (start - ramp)) / ramp, 0.0, 1.0)
+            fall = np.clip(((end + ramp) - s) / ramp, 0.0, 1.0)
+            profile = np.minimum(rise, fall)
+            self.offset = offset * (0.5 - 0.5 * np.cos(np.pi * profile))
+            self.pass_plan = _Pass(start, end, offset, cluster)
+            return
+
+    def _pass_clear(self, truth: WorldTruth, target_lane: int, same_direction: bool, start: float, end: float) -> bool:
+        lanes = np.asarray(truth.actor_lanes)
+        st = np.asarray(truth.actor_states)
+        s_all = np.asarray(truth.actor_lane_s)
+        flags = np.asarray(truth.actor_flags)
+        ego = truth.ego
+        here = self.path_s[self.idx]
+        pass_time = (end - here) / self.cfg.pass_speed_mps + 2.0
+        target = self.town.lanes[target_lane]
+        p_end = self.path[min(np.searchsorted(self.path_s, end), len(self.path) - 1)]
+        for k in np.flatnonzero(lanes == target_lane):
+            if flags[k] & FLAG_STATIC:
+                # a static thing in the target lane inside the pass region blocks it
+                d_k = math.hypot(st[k, 0] - ego.x_m, st[k, 1] - ego.y_m)
+                if d_k < (end - here) + 5.0:
+                    return False
+                continue
+            if same_direction:
+                rel = s_all[k] - target.centre.project(ego.x_m, ego.y_m)[0]
+                if -25.0 < rel < (end - here) + 10.0:
+                    return False
+            else:
+                # oncoming: time until it reaches the end of the pass region
+                s_end_on_target, _ = target.centre.project(float(p_end[0]), float(p_end[1]))
+                dist = s_end_on_target - s_all[k]
+                if dist < -5.0:
+                    continue
+                eta = dist / max(st[k, 3], 0.1)
+                if eta < pass_time + self.cfg.pass_gap_s:
+                    return False
+        if not same_direction:
+            # cars about to come onto the oncoming lane from behind the region
+            for pred in target.predecessors:
+                for k in np.flatnonzero(lanes == pred):
+                    eta = (self.town.lanes[pred].length - s_all[k]) / max(st[k, 3], 0.1)
+                    if eta < pass_time + self.cfg.pass_gap_s:
+                        return False
+        return True
