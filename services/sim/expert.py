@@ -55,6 +55,8 @@ class ExpertConfig:
     headway_s: float = 1.3
     jam_m: float = 3.0
     """Bumper gap kept when stopped behind something [m]."""
+    static_jam_m: float = 8.0
+    """Bumper gap kept behind a static blocker, room to steer around it [m]."""
     comfort_accel_mps2: float = 2.5
     comfort_decel_mps2: float = 3.5
     corridor_margin_m: float = 0.35
@@ -170,6 +172,11 @@ class Expert:
         if self.pass_plan is not None and self.path_s[self.idx] > self.pass_plan.end_s + 5.0:
             self.pass_plan = None
             self.offset[:] = 0.0
+        elif (self.pass_plan is not None and blocker >= 0 and blocker not in static_ids and gap < 25.0
+              and self.path_s[self.idx] < self.pass_plan.start_s + 4.0):
+            # something came into the lane we meant to borrow: stay in our lane
+            self.pass_plan = None
+            self.offset[:] = 0.0
         # speed target from limits and curves ahead
         lanes_k = self.path_lane[np.clip(np.searchsorted(self.path_s, sample_s), 0, len(self.path_s) - 1)]
         caps = np.minimum(self.table.speed_cap[lanes_k] * self.cfg.speed_factor, self.cfg.max_speed_mps)
@@ -181,7 +188,8 @@ class Expert:
             v0 = min(v0, self.cfg.kerb_speed_mps)
         # junction gate and signals
         stop_gap, why = self._gate(truth, t)
-        jam = self.cfg.jam_m
+        # wait far enough behind a static blocker to steer around it later
+        jam = self.cfg.static_jam_m if blocker in static_ids else self.cfg.jam_m
         if stop_gap < gap:
             gap, lead_v, jam, reason = stop_gap, 0.0, 0.5, why
         acc = float(
@@ -292,7 +300,8 @@ class Expert:
             state = int(truth.signal_states[group])
             if state == int(SignalState.RED) and front > -0.5:
                 return max(front, 0.0), "red light"
-            if state == int(SignalState.YELLOW) and front > v * v / (2 * 3.5) + 1.0:
+            # on yellow go only when it is too late to stop (never from a standstill)
+            if state == int(SignalState.YELLOW) and front > -0.5 and (v < 3.0 or front > v * v / (2 * 6.0) + 0.5):
                 return max(front, 0.0), "yellow light"
         if approach in town.stop_of_lane:
             stopped = self.stopped_at.get(approach)
@@ -398,8 +407,10 @@ class Expert:
                     changed = True
         start = max(here + 2.0, lo - 14.0)
         end = hi + 12.0
-        for side, target, same in ((1.0, lane.left_id, lane.left_same_direction),
-                                   (-1.0, lane.right_id, lane.right_same_direction)):
+        options = [(1.0, lane.left_id, lane.left_same_direction), (-1.0, lane.right_id, lane.right_same_direction)]
+        # a free lane of our own direction first; the oncoming lane last
+        options.sort(key=lambda o: not o[2])
+        for side, target, same in options:
             if target < 0:
                 continue
             if not same and side < 0:
@@ -417,40 +428,51 @@ class Expert:
             return
 
     def _pass_clear(self, truth: WorldTruth, target_lane: int, same_direction: bool, start: float, end: float) -> bool:
+        """Whether the lane to borrow stays free for the whole pass.
+
+        Oncoming cars are timed at the speed they will reach (the limit), not
+        the speed they have now, and cars still in the junction feeding the
+        oncoming lane count too.
+        """
         lanes = np.asarray(truth.actor_lanes)
         st = np.asarray(truth.actor_states)
         s_all = np.asarray(truth.actor_lane_s)
         flags = np.asarray(truth.actor_flags)
+        nxt = np.asarray(truth.actor_next_lanes)
         ego = truth.ego
         here = self.path_s[self.idx]
         pass_time = (end - here) / self.cfg.pass_speed_mps + 2.0
+        need = pass_time + self.cfg.pass_gap_s
         target = self.town.lanes[target_lane]
+        limit = target.speed_limit_mps
         p_end = self.path[min(np.searchsorted(self.path_s, end), len(self.path) - 1)]
+        s_end_on_target, _ = target.centre.project(float(p_end[0]), float(p_end[1]))
+        s_ego_on_target, _ = target.centre.project(ego.x_m, ego.y_m)
         for k in np.flatnonzero(lanes == target_lane):
             if flags[k] & FLAG_STATIC:
-                # a static thing in the target lane inside the pass region blocks it
-                d_k = math.hypot(st[k, 0] - ego.x_m, st[k, 1] - ego.y_m)
-                if d_k < (end - here) + 5.0:
+                if math.hypot(st[k, 0] - ego.x_m, st[k, 1] - ego.y_m) < (end - here) + 5.0:
                     return False
                 continue
             if same_direction:
-                rel = s_all[k] - target.centre.project(ego.x_m, ego.y_m)[0]
-                if -25.0 < rel < (end - here) + 10.0:
+                if -25.0 < s_all[k] - s_ego_on_target < (end - here) + 10.0:
                     return False
-            else:
-                # oncoming: time until it reaches the end of the pass region
-                s_end_on_target, _ = target.centre.project(float(p_end[0]), float(p_end[1]))
-                dist = s_end_on_target - s_all[k]
-                if dist < -5.0:
-                    continue
-                eta = dist / max(st[k, 3], 0.1)
-                if eta < pass_time + self.cfg.pass_gap_s:
-                    return False
+                continue
+            if s_all[k] > s_ego_on_target + 5.0:
+                continue  # already behind us
+            dist = s_end_on_target - s_all[k]
+            if dist < 40.0 or dist / max(st[k, 3], 0.8 * limit, 0.1) < need:
+                return False
         if not same_direction:
-            # cars about to come onto the oncoming lane from behind the region
+            # cars in (or about to enter) the junction that feeds the oncoming lane
             for pred in target.predecessors:
-                for k in np.flatnonzero(lanes == pred):
-                    eta = (self.town.lanes[pred].length - s_all[k]) / max(st[k, 3], 0.1)
-                    if eta < pass_time + self.cfg.pass_gap_s:
-                        return False
+                feeders = [pred] + list(self.town.lanes[pred].predecessors)
+                for lane_id in feeders:
+                    lane = self.town.lanes[lane_id]
+                    for k in np.flatnonzero(lanes == lane_id):
+                        if lane_id != pred and nxt[k] != pred:
+                            continue
+                        dist = (lane.length - s_all[k]) + (self.town.lanes[pred].length if lane_id != pred else 0.0)
+                        dist += s_end_on_target
+                        if dist / max(st[k, 3], 0.8 * limit, 0.1) < need:
+                            return False
         return True

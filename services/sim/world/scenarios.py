@@ -185,13 +185,28 @@ class _Obstacle(Scenario):
 
     def setup(self, world: World) -> None:
         if self.at_setup:
-            self._place(world, self.trigger_m + self.p("ahead_m", 30.0))
+            # far enough that the oncoming cars are on their way before the
+            # ego is close enough to decide whether to pass
+            self._place(world, self.trigger_m + self.p("ahead_m", 60.0))
 
     def trigger(self, world: World) -> None:
         if not self.at_setup:
             self._place(world, world.progress_m + self.p("ahead_m", 50.0))
-        self._oncoming_next = world.t
-        self._oncoming_count = 0
+        # the oncoming stream is on its way from the start, so it is visible
+        opp = self._opposite(world, self.lane_id, self.s)
+        if opp is None:
+            return
+        opp_lane, opp_s = opp
+        speed = self.p("oncoming_speed_mps", 5.56)
+        first = self.p("oncoming_start_m", 60.0)
+        gap = self.p("oncoming_gap_m", 28.0)
+        for k in range(int(self.p("oncoming", 3))):
+            start = opp_s - first - k * gap
+            if start < 2.0:
+                break
+            if world.spot_free(opp_lane, start, 10.0):
+                slot = world.spawn_vehicle(opp_lane, start, v=speed, flags=FLAG_NO_LANE_CHANGE)
+                world.traffic.speed_override[slot] = speed * 1.6
 
     def _place(self, world: World, d: float) -> None:
         lane_id, s = self._lane_spot(world, d)
@@ -204,22 +219,6 @@ class _Obstacle(Scenario):
             h = lane.heading_at(s)
             back = lane.position(max(s - 9.0, 0.0))
             world.add_prop(float(back[0]), float(back[1]), h, 0.5, 0.5, (1.0, 0.3, 0.0), "static.triangle")
-
-    def update(self, world: World) -> None:
-        max_cars = int(self.p("oncoming", 3))
-        if self._oncoming_count >= max_cars or world.t < self._oncoming_next:
-            return
-        opp = self._opposite(world, self.lane_id, self.s)
-        if opp is None:
-            self.done = True
-            return
-        opp_lane, opp_s = opp
-        start = max(opp_s - self.p("oncoming_start_m", 70.0), 2.0)
-        if world.spot_free(opp_lane, start, 14.0):
-            slot = world.spawn_vehicle(opp_lane, start, v=self.p("oncoming_speed_mps", 5.56), flags=FLAG_NO_LANE_CHANGE)
-            world.traffic.speed_override[slot] = self.p("oncoming_speed_mps", 5.56) * 1.6
-            self._oncoming_count += 1
-        self._oncoming_next = world.t + self.p("oncoming_gap_s", 7.0)
 
 
 class OvertakeOncoming(_Obstacle):

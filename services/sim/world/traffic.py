@@ -53,6 +53,8 @@ STOP_SIGN_WAIT_S = 1.0
 STUCK_RESPAWN_S = 40.0
 """A background car standing still this long (not at a signal) is respawned."""
 JUNCTION_STUCK_RESPAWN_S = 20.0
+STATIC_WAIT_RESPAWN_S = 6.0
+"""A background car standing this long behind a static obstacle leaves."""
 
 
 class VehicleMode:
@@ -93,6 +95,9 @@ class Traffic:
         self.next_id = next_id
         self.ego_xy = np.zeros(2)
         """Where the ego is (respawns keep away from it)."""
+        self.ego_id = 1
+        """Actor id of the ego."""
+        self.ego_yaw = 0.0
         self.extra_xy = np.zeros((0, 2))
         """Other occupied points (pedestrians, props) respawns avoid."""
         self.table = table
@@ -126,6 +131,12 @@ class Traffic:
         self.colour = np.zeros((n, 3), dtype=np.float32)
         self.background = np.zeros(n, dtype=bool)
         self.accel = np.zeros(n)
+        self.blocked_lanes: set[int] = set()
+        """Lanes with a static obstacle in them (routes avoid them)."""
+        self.static_ids: set[int] = set()
+        """Actor ids of static obstacles (parked, broken down, props)."""
+        self.blocker = np.full(n, -1, dtype=np.int64)
+        self.static_wait_s = np.zeros(n)
         self.respawns = 0
         self.collisions_npc = 0
 
@@ -210,6 +221,13 @@ class Traffic:
         self.path[i, : len(lanes)] = lanes
         self._extend_path(i)
 
+    def _open(self, lane: int) -> bool:
+        """Not blocked by a static obstacle (for a connector: nor its exit)."""
+        if lane in self.blocked_lanes:
+            return False
+        succ = self.town.lanes[lane].successors
+        return not (self.town.lanes[lane].is_connector and succ and succ[0] in self.blocked_lanes)
+
     def _extend_path(self, i: int) -> None:
         path = [int(p) for p in self.path[i] if p >= 0]
         last = path[-1] if path else int(self.lane[i])
@@ -217,7 +235,8 @@ class Traffic:
             succ = self.town.lanes[last].successors
             if not succ:
                 break
-            last = int(succ[int(self.rng.integers(0, len(succ)))])
+            open_succ = [x for x in succ if self._open(x)] or succ
+            last = int(open_succ[int(self.rng.integers(0, len(open_succ)))])
             path.append(last)
         self.path[i] = -1
         self.path[i, : len(path)] = path
@@ -375,6 +394,7 @@ class Traffic:
         )
         gap = hits.q_m - self.length[drive] / 2
         lead_v = np.maximum(hits.speed_along_mps, 0.0)
+        self.blocker[drive] = hits.owner
         # speed target: lane limit, curves ahead, overrides
         caps = self.table.speed_cap[lanes_k] * self.v_factor[drive][:, None]
         reach = np.sqrt(caps**2 + 2.0 * 2.0 * np.maximum(q[None, :] - 4.0, 0.0))
@@ -531,22 +551,41 @@ class Traffic:
         self.ego_xy = ego_xy
         still = self.v[drive] < 0.1
         self.still_s[drive] = np.where(still, self.still_s[drive] + dt, 0.0)
+        behind_static = still & np.isin(self.blocker[drive], list(self.static_ids))
+        self.static_wait_s[drive] = np.where(behind_static, self.static_wait_s[drive] + dt, 0.0)
+        # a background car stuck behind a static obstacle leaves (turns off the road)
+        for i in drive[self.static_wait_s[drive] > STATIC_WAIT_RESPAWN_S]:
+            if self.background[int(i)]:
+                self._respawn(int(i))
         for i in drive[self.still_s[drive] > JUNCTION_STUCK_RESPAWN_S]:
             i = int(i)
+            if self.blocker[i] == self.ego_id and self._head_on(i):
+                self._respawn(i)  # deadlock breaker: it faced the ego in its lane too long
+                continue
             if not self.background[i]:
                 continue
             lane = self.town.lanes[int(self.lane[i])]
             at_red = lane.id in self.town.signal_of_lane
             limit = JUNCTION_STUCK_RESPAWN_S if lane.is_connector else STUCK_RESPAWN_S
             if self.still_s[i] > limit and not (at_red and self.still_s[i] < 90.0):
-                if np.hypot(self.x[i] - ego_xy[0], self.y[i] - ego_xy[1]) > 25.0 or lane.is_connector:
+                far = np.hypot(self.x[i] - ego_xy[0], self.y[i] - ego_xy[1]) > 25.0
+                # facing the ego head-on (it borrowed our lane) for long: give way by leaving
+                if far or lane.is_connector or self.blocker[i] == self.ego_id:
                     self._respawn(i)
+
+    def _head_on(self, i: int) -> bool:
+        """Whether the ego faces vehicle ``i`` (heading roughly opposite)."""
+        dx, dy = self.ego_xy[0] - self.x[i], self.ego_xy[1] - self.y[i]
+        return math.hypot(dx, dy) < 30.0 and abs(float(wrap_angle(self.ego_yaw - self.yaw[i]))) > math.radians(120)
 
     # -- spawning --------------------------------------------------------------
     def spawn_point(self, others: np.ndarray, ego_xy: np.ndarray, min_ego_m: float, clearance_m: float = 12.0,
                     tries: int = 60) -> tuple[int, float] | None:
         """A random free spot on a driving lane, away from ``others`` and the ego."""
-        lanes = [lane for lane in self.town.lanes if not lane.is_connector and lane.length > 20.0]
+        lanes = [
+            lane for lane in self.town.lanes
+            if not lane.is_connector and lane.length > 20.0 and lane.id not in self.blocked_lanes
+        ]
         weights = np.array([lane.length for lane in lanes])
         weights /= weights.sum()
         for _ in range(tries):

@@ -156,6 +156,7 @@ class World:
         self.scenarios: list[Scenario] = [build_scenario(s, i) for i, s in enumerate(spec.scenarios)]
         for scenario in self.scenarios:
             scenario.setup(self)
+        self._update_statics()
         self._populate()
         self.physics = Physics(self.town.buildings)
         self._posts = self._post_boxes()
@@ -175,7 +176,10 @@ class World:
 
     def spawn_vehicle(self, lane: int, s: float, **kwargs) -> int:
         """Place a (scenario) vehicle; returns its traffic slot."""
-        return self.traffic.add(self._new_id(), lane, s, **kwargs)
+        slot = self.traffic.add(self._new_id(), lane, s, **kwargs)
+        if kwargs.get("flags", 0) & FLAG_STATIC:
+            self._static_dirty = True
+        return slot
 
     def spawn_walker_scripted(self, path: np.ndarray, speed_mps: float, start_s: float,
                               kind: ActorKind = ActorKind.PEDESTRIAN) -> Walker:
@@ -188,6 +192,18 @@ class World:
                            "colour": np.array(colour, np.float32), "label": label})
         self._static_dirty = True
         return aid
+
+    def _update_statics(self) -> None:
+        """Tell traffic which actors are static obstacles and which lanes they block."""
+        tr = self.traffic
+        static = np.flatnonzero(tr.active & ((tr.flags & FLAG_STATIC) != 0))
+        tr.static_ids = {int(tr.aid[i]) for i in static} | {int(p["id"]) for p in self.props}
+        blocked = {int(tr.lane[i]) for i in static if tr.lane[i] >= 0}
+        for p in self.props:
+            for lane_id, _s, _off, dist in self.town.index.nearby(p["x"], p["y"], 4.0):
+                if dist < self.town.lanes[lane_id].width_m / 2 and not self.town.lanes[lane_id].is_connector:
+                    blocked.add(lane_id)
+        tr.blocked_lanes = blocked
 
     def spot_free(self, lane: int, s: float, clearance_m: float) -> bool:
         p = self.town.lanes[lane].position(s)
@@ -382,6 +398,7 @@ class World:
                 scenario.update(self)
         if self._static_dirty:
             self._scene_static = self._static_scene()
+            self._update_statics()
         self._signals = self._signal_states()
         actors = self._actors()
         feet = footprints(actors["ids"], actors["x"], actors["y"], actors["yaw"], actors["v"], actors["length"], actors["width"])
@@ -389,6 +406,7 @@ class World:
         ego_xy = np.array([self.ego.x, self.ego.y])
         if self.peds.walkers:
             self.traffic.extra_xy = self.peds.states()[:, :2]
+        self.traffic.ego_yaw = self.ego.yaw
         self.traffic.step(dt, self.t, feet, occupancy, self._signals, ego_xy)
         vehicles = np.column_stack((actors["x"], actors["y"], actors["yaw"], actors["v"]))[
             np.isin(actors["kinds"], (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))

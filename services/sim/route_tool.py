@@ -1,0 +1,270 @@
+"""Generate the shipped route files (deterministic; the YAML is committed).
+
+``python -m services.sim.route_tool --out routes`` writes
+``leaderboard_v1.yaml`` (26 routes over the seven towns, 0.4-2.5 km, with
+scenarios placed where their geometry allows: obstacles on straight
+two-way stretches, junction scenarios before the right kind of junction)
+and ``ablation_long.yaml`` (``town01-long``, ``town02-long``,
+``town04-long`` with more edge cases as they go, as in the paper's
+ablation). Run it again after changing a town and review the diff.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from schemas.route import RouteSpec, ScenarioSpec, ScenarioType, TrafficSpec
+from schemas.sim import JunctionControl, TurnKind
+from services.sim.world.road import Town
+from services.sim.world.route import PlannedRoute, RouteError, plan_route
+from services.sim.world.towns import load_town
+
+__all__ = ["generate", "main"]
+
+T = ScenarioType
+MIN_SPACING_M = 130.0
+"""Distance kept between two scenario triggers on one route."""
+START_CLEAR_M = 40.0
+
+
+@dataclass
+class _Marks:
+    """Where a planned route runs straight and where it crosses junctions."""
+
+    stretches: list[tuple[float, float, int]]
+    """(start, end, lane) of runs on one driving lane."""
+    junctions: list[tuple[float, float, int]]
+    """(start, end, connector) of runs through a junction."""
+
+
+def _marks(town: Town, route: PlannedRoute) -> _Marks:
+    s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(route.dense, axis=0), axis=1))))
+    lanes = route.dense_lane
+    stretches, junctions = [], []
+    i = 0
+    while i < len(lanes):
+        j = i
+        while j + 1 < len(lanes) and lanes[j + 1] == lanes[i]:
+            j += 1
+        lane = town.lanes[int(lanes[i])]
+        target = junctions if lane.is_connector else stretches
+        target.append((float(s[i]), float(s[j]), int(lanes[i])))
+        i = j + 1
+    return _Marks(stretches, junctions)
+
+
+def _two_way(town: Town, lane_id: int) -> bool:
+    lane = town.lanes[lane_id]
+    return lane.left_id >= 0 and not lane.left_same_direction
+
+
+def _multi_lane(town: Town, lane_id: int) -> bool:
+    lane = town.lanes[lane_id]
+    return (lane.left_id >= 0 and lane.left_same_direction) or (lane.right_id >= 0 and lane.right_same_direction)
+
+
+def _stretch_trigger(marks: _Marks, need_m: float, town: Town, pred) -> list[float]:
+    """Trigger points whose next ``need_m`` metres lie on one suitable lane."""
+    out = []
+    for start, end, lane in marks.stretches:
+        if not pred(town, lane):
+            continue
+        d = start + 15.0
+        while d + need_m <= end - 15.0:
+            out.append(d)
+            d += 25.0
+    return out
+
+
+def _junction_trigger(marks: _Marks, town: Town, before_m: float, pred) -> list[float]:
+    out = []
+    for start, _end, conn in marks.junctions:
+        lane = town.lanes[conn]
+        junction = town.junctions[lane.junction_id]
+        if len(junction.connectors) <= 2 or not pred(town, lane, junction):
+            continue
+        if start - before_m > START_CLEAR_M:
+            out.append(start - before_m)
+    return out
+
+
+def _any(town: Town, lane: int) -> bool:
+    return True
+
+
+def _candidates(kind: ScenarioType, marks: _Marks, town: Town) -> list[float]:
+    straight = {
+        T.CONTROL_LOSS: (100.0, _any),
+        T.LEAD_VEHICLE_BRAKE: (75.0, _any),
+        T.OCCLUDED_PEDESTRIAN: (30.0, _any),
+        T.SLOW_LEAD_VEHICLE: (80.0, _any),
+        T.OVERTAKE_ONCOMING: (110.0, _two_way),
+        T.BROKEN_DOWN_VEHICLE: (100.0, _two_way),
+        T.CONSTRUCTION_ZONE: (85.0, lambda t, lane: _two_way(t, lane) or _multi_lane(t, lane)),
+        T.DOUBLE_PARKED: (90.0, _two_way),
+        T.KERB_PEDESTRIAN: (40.0, _any),
+    }
+    if kind in straight:
+        need, pred = straight[kind]
+        return _stretch_trigger(marks, need, town, pred)
+    signal = {JunctionControl.SIGNAL}
+    unsignalised = {JunctionControl.ALL_WAY_STOP, JunctionControl.MINOR_STOP, JunctionControl.PRIORITY}
+    junction = {
+        T.CYCLIST_AFTER_TURN: (15.0, lambda t, lane, j: lane.turn in (TurnKind.LEFT, TurnKind.RIGHT)),
+        T.RED_LIGHT_RUNNER: (45.0, lambda t, lane, j: j.control in signal),
+        T.UNPROTECTED_LEFT: (45.0, lambda t, lane, j: lane.turn is TurnKind.LEFT),
+        T.RIGHT_TURN_CROSSING: (45.0, lambda t, lane, j: lane.turn is TurnKind.RIGHT),
+        T.UNSIGNALISED_JUNCTION: (45.0, lambda t, lane, j: j.control in unsignalised),
+        T.JUNCTION_DEADLOCK: (50.0, lambda t, lane, j: True),
+    }
+    before, pred = junction[kind]
+    return _junction_trigger(marks, town, before, pred)
+
+
+def _neighbours(town: Town, node: str) -> list[str]:
+    out = []
+    for road in town.roads:
+        if road.a == node and road.forward:
+            out.append(road.b)
+        elif road.b == node and road.backward:
+            out.append(road.a)
+    return sorted(out)
+
+
+def _walk(town: Town, rng: np.random.Generator, target_m: float) -> list[str]:
+    nodes = sorted(n for n in town.nodes if _neighbours(town, n))
+    path = [nodes[int(rng.integers(0, len(nodes)))]]
+    used: set[tuple[str, str]] = set()
+    length = 0.0
+    while length < target_m and len(path) < 40:
+        here = path[-1]
+        options = [n for n in _neighbours(town, here) if (len(path) < 2 or n != path[-2]) and (here, n) not in used]
+        if not options:
+            break
+        nxt = options[int(rng.integers(0, len(options)))]
+        used.add((here, nxt))
+        length += town.road_between(here, nxt).centre.length
+        path.append(nxt)
+    return path
+
+
+def _route(
+    town_name: str, route_id: str, wishes: list[ScenarioType], length_m: tuple[float, float],
+    traffic: TrafficSpec, seed: int,
+) -> RouteSpec:
+    town = load_town(town_name)
+    rng = np.random.default_rng(seed)
+    best: tuple[int, RouteSpec] | None = None
+    for _ in range(400):
+        target = float(rng.uniform(*length_m))
+        path = _walk(town, rng, target / 0.9)
+        if len(path) < 2:
+            continue
+        spec = RouteSpec(id=route_id, town=town_name, path=path, start_frac=0.1, end_frac=0.8, traffic=traffic)
+        try:
+            planned = plan_route(town, spec)
+        except RouteError:
+            continue
+        if not length_m[0] <= planned.length_m <= length_m[1]:
+            continue
+        marks = _marks(town, planned)
+        placed: list[ScenarioSpec] = []
+        for kind in wishes:
+            taken = [p.trigger_m for p in placed]
+            options = [d for d in _candidates(kind, marks, town)
+                       if d >= START_CLEAR_M and d < planned.length_m - 60.0
+                       and all(abs(d - t) >= MIN_SPACING_M for t in taken)]
+            if options:
+                d = options[int(rng.integers(0, len(options)))]
+                placed.append(ScenarioSpec(id=f"{kind.value}-{len(placed)}", type=kind, trigger_m=round(d, 1)))
+        candidate = spec.model_copy(update={"scenarios": sorted(placed, key=lambda p: p.trigger_m)})
+        score = len(placed)
+        if best is None or score > best[0]:
+            best = (score, candidate)
+        if score == len(wishes):
+            break
+    if best is None:
+        raise RuntimeError(f"no route found for {route_id}")
+    return best[1]
+
+
+_LEADERBOARD: list[tuple[str, list[list[ScenarioType]], TrafficSpec]] = [
+    ("town01", [[T.BROKEN_DOWN_VEHICLE, T.CONTROL_LOSS], [T.OVERTAKE_ONCOMING, T.SLOW_LEAD_VEHICLE],
+                [T.UNSIGNALISED_JUNCTION, T.LEAD_VEHICLE_BRAKE], [T.CONTROL_LOSS, T.CYCLIST_AFTER_TURN]],
+     TrafficSpec(vehicles=30, pedestrians=0)),
+    ("town02", [[T.RED_LIGHT_RUNNER, T.OCCLUDED_PEDESTRIAN], [T.UNPROTECTED_LEFT, T.KERB_PEDESTRIAN],
+                [T.RIGHT_TURN_CROSSING, T.LEAD_VEHICLE_BRAKE], [T.JUNCTION_DEADLOCK, T.OCCLUDED_PEDESTRIAN]],
+     TrafficSpec(vehicles=45, pedestrians=14)),
+    ("town03", [[T.CONSTRUCTION_ZONE, T.SLOW_LEAD_VEHICLE], [T.RED_LIGHT_RUNNER, T.LEAD_VEHICLE_BRAKE],
+                [T.UNPROTECTED_LEFT, T.CONSTRUCTION_ZONE], [T.RIGHT_TURN_CROSSING, T.CYCLIST_AFTER_TURN]],
+     TrafficSpec(vehicles=50, pedestrians=14)),
+    ("town04", [[T.LEAD_VEHICLE_BRAKE, T.SLOW_LEAD_VEHICLE], [T.CONSTRUCTION_ZONE, T.UNSIGNALISED_JUNCTION],
+                [T.CYCLIST_AFTER_TURN, T.RED_LIGHT_RUNNER], [T.CONTROL_LOSS, T.JUNCTION_DEADLOCK]],
+     TrafficSpec(vehicles=50, pedestrians=8)),
+    ("town05", [[T.UNPROTECTED_LEFT, T.OCCLUDED_PEDESTRIAN], [T.RED_LIGHT_RUNNER, T.RIGHT_TURN_CROSSING],
+                [T.JUNCTION_DEADLOCK, T.KERB_PEDESTRIAN], [T.BROKEN_DOWN_VEHICLE, T.CYCLIST_AFTER_TURN]],
+     TrafficSpec(vehicles=45, pedestrians=14)),
+    ("town06", [[T.UNSIGNALISED_JUNCTION, T.OCCLUDED_PEDESTRIAN], [T.UNSIGNALISED_JUNCTION, T.DOUBLE_PARKED],
+                [T.KERB_PEDESTRIAN, T.LEAD_VEHICLE_BRAKE]],
+     TrafficSpec(vehicles=35, pedestrians=12)),
+    ("town07", [[T.DOUBLE_PARKED, T.KERB_PEDESTRIAN], [T.BROKEN_DOWN_VEHICLE, T.UNSIGNALISED_JUNCTION],
+                [T.OCCLUDED_PEDESTRIAN, T.DOUBLE_PARKED]],
+     TrafficSpec(vehicles=30, pedestrians=12)),
+]
+
+_ABLATION: list[tuple[str, list[ScenarioType], TrafficSpec, tuple[float, float]]] = [
+    ("town01", [T.CONTROL_LOSS, T.BROKEN_DOWN_VEHICLE], TrafficSpec(vehicles=30, pedestrians=0), (1800.0, 2300.0)),
+    ("town02", [T.RED_LIGHT_RUNNER, T.KERB_PEDESTRIAN, T.DOUBLE_PARKED, T.JUNCTION_DEADLOCK],
+     TrafficSpec(vehicles=45, pedestrians=14), (1800.0, 2400.0)),
+    ("town04", [T.LEAD_VEHICLE_BRAKE, T.CONSTRUCTION_ZONE, T.DOUBLE_PARKED, T.KERB_PEDESTRIAN,
+                T.JUNCTION_DEADLOCK, T.OCCLUDED_PEDESTRIAN],
+     TrafficSpec(vehicles=50, pedestrians=10), (2000.0, 2500.0)),
+]
+
+
+def generate() -> dict[str, dict]:
+    """The route files, as plain data keyed by file name."""
+    routes = []
+    for t, (town, wish_lists, traffic) in enumerate(_LEADERBOARD):
+        for k, wishes in enumerate(wish_lists):
+            lo, hi = (400.0, 1200.0) if k % 2 == 0 else (900.0, 2500.0)
+            routes.append(_route(town, f"{town}-r{k + 1}", wishes, (lo, hi), traffic, seed=1000 * t + k))
+    ablation = [
+        _route(town, f"{town}-long", wishes, length, traffic, seed=5000 + i)
+        for i, (town, wishes, traffic, length) in enumerate(_ABLATION)
+    ]
+
+    def dump(items: list[RouteSpec], description: str) -> dict:
+        return {
+            "version": 1,
+            "description": description,
+            "routes": [r.model_dump(mode="json", exclude_none=True) for r in items],
+        }
+
+    return {
+        "leaderboard_v1.yaml": dump(routes, "26 routes over the seven towns (0.4-2.5 km), Leaderboard 1.0 "
+                                    "scenarios 1-10 and the edge cases; generated by services.sim.route_tool"),
+        "ablation_long.yaml": dump(ablation, "Long routes of rising difficulty for the LLM ablation "
+                                   "(more edge cases each); generated by services.sim.route_tool"),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.sim.route_tool", description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("routes"))
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name, data in generate().items():
+        path = args.out / name
+        path.write_text(yaml.safe_dump(data, sort_keys=False, width=100))
+        print(f"{path}: {len(data['routes'])} routes")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
