@@ -14,7 +14,7 @@ __all__ = ["SimConfig"]
 class SensorSettings(ServiceConfig):
     """Sensor layout and noise (see services/sim/world/sensors.py)."""
 
-    lidar_rays: int = Field(default=540, ge=90, le=4096)
+    lidar_rays: int = Field(default=360, ge=90, le=4096)
     lidar_range_m: float = Field(default=40.0, gt=5.0)
     lidar_noise_m: float = Field(default=0.03, ge=0.0)
     lidar_dropout: float = Field(default=0.02, ge=0.0, lt=1.0)

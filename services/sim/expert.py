@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from schemas.sim import ActorKind, SignalState, WorldTruth
+from schemas.sim import ActorKind, SignalState, TurnKind, WorldTruth
 from services.sim.world.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
 from services.sim.world.geometry import cumulative_length, wrap_angle
 from services.sim.world.kinematics import (
@@ -300,9 +300,16 @@ class Expert:
             state = int(truth.signal_states[group])
             if state == int(SignalState.RED) and front > -0.5:
                 return max(front, 0.0), "red light"
-            # on yellow go only when it is too late to stop (never from a standstill)
-            if state == int(SignalState.YELLOW) and front > -0.5 and (v < 3.0 or front > v * v / (2 * 6.0) + 0.5):
-                return max(front, 0.0), "yellow light"
+            if state == int(SignalState.YELLOW) and front > -0.5:
+                # go when too late to stop; a left turner waiting at the line
+                # clears on a fresh yellow (oncoming traffic stops then)
+                g = town.signal_groups[group]
+                scheduled = int(g.state_at(t)) == state
+                left_yellow = (self.town.lanes[conn].turn is TurnKind.LEFT and front < 2.0
+                               and scheduled and g.time_to_change_s(t) > 2.5)
+                too_late = v >= 3.0 and front <= v * v / (2 * 6.0) + 0.5
+                if not (too_late or left_yellow):
+                    return max(front, 0.0), "yellow light"
         if approach in town.stop_of_lane:
             stopped = self.stopped_at.get(approach)
             if stopped is None:
@@ -352,20 +359,24 @@ class Expert:
                     continue
                 if s_all[k] + length / 2 > b0 - 1.0:
                     return False
-                eta = (b0 - s_all[k] - length / 2) / max(st[k, 3], 0.5)
+                v_other = min(town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps)
+                eta = time_to_cover(b0 - s_all[k] - length / 2, float(st[k, 3]), v_other)
                 if eta < t_out + 1.5:
                     return False
             preds = town.lanes[other].predecessors
             for k in np.flatnonzero(np.isin(lanes, preds) & (nxt == other)):
                 pred = town.lanes[int(lanes[k])]
                 remaining = pred.length - s_all[k] - st[k, 4] / 2
-                speed = max(st[k, 3], 1.0)
-                t_other_in = (remaining + b0) / speed
-                t_other_out = (remaining + b1 + st[k, 4]) / speed
+                v_other = min(town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps)
+                t_other_in = time_to_cover(remaining + b0, float(st[k, 3]), v_other)
+                t_other_out = time_to_cover(remaining + b1 + st[k, 4], float(st[k, 3]), v_other)
                 granted = bool(flags[k] & FLAG_GRANTED)
                 group = town.signal_of_lane.get(int(lanes[k]))
-                red = group is not None and int(truth.signal_states[group]) == int(SignalState.RED)
-                fast = st[k, 3] > 3.0 and not red and t_other_in < 4.0
+                state = int(truth.signal_states[group]) if group is not None else -1
+                stopping = state == int(SignalState.RED) or (
+                    state == int(SignalState.YELLOW) and remaining > st[k, 3] ** 2 / (2 * 4.0) + 1.0
+                )
+                fast = st[k, 3] > 3.0 and not stopping and t_other_in < 4.0
                 if not (granted or fast):
                     continue
                 if t_other_in < t_out + 1.5 and t_in < t_other_out + 1.5:

@@ -118,18 +118,25 @@ def path_hits(
     speed_along = np.zeros(n)
     if n == 0 or len(feet.radii) == 0:
         return PathHits(q_hit, owner, speed_along)
-    reach = float(q[-1]) + 6.0
+    # a driver only needs to look as far as it could need to stop from its speed
+    look = float(q[-1]) + 6.0
+    if speed is not None:
+        reach = np.minimum(12.0 + 3.2 * speed, look)
+    else:
+        reach = np.full(n, look)
     rel = feet.centres[None, :, :] - origin[:, None, :]
-    dist2 = np.einsum("ncd,ncd->nc", rel, rel)
+    dist2 = rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1]
     fwd = rel[..., 0] * np.cos(heading)[:, None] + rel[..., 1] * np.sin(heading)[:, None]
-    cand = (dist2 < reach * reach) & (fwd > -3.0) & (feet.owner[None, :] != self_ids[:, None])
+    cand = (dist2 < (reach * reach)[:, None]) & (fwd > -3.0) & (feet.owner[None, :] != self_ids[:, None])
     if ignore is not None:
         cand &= ~ignore
     pi, ci = np.nonzero(cand)
     if len(pi) == 0:
         return PathHits(q_hit, owner, speed_along)
-    d = np.linalg.norm(samples[pi] - feet.centres[ci][:, None, :], axis=-1)  # (P, K)
-    inside = d < (half_width[pi] + feet.radii[ci])[:, None]
+    diff = samples[pi] - feet.centres[ci][:, None, :]  # (P, K, 2)
+    d2 = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
+    reach_c = half_width[pi] + feet.radii[ci]
+    inside = d2 < (reach_c * reach_c)[:, None]
     if feet.time_s is not None and speed is not None:
         t_circle = feet.time_s[ci]
         arrive = q[None, :] / np.maximum(speed[pi], 1.5)[:, None]

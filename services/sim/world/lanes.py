@@ -43,6 +43,18 @@ class LaneTable:
             [min(lane.speed_limit_mps, lane.curve_speed_mps) for lane in town.lanes]
         )
         self.is_connector = np.array([lane.is_connector for lane in town.lanes])
+        self.stop_s = np.array(
+            [lane.stop_s_m if lane.stop_s_m is not None else lane.length for lane in town.lanes]
+        )
+        """Where cars stop before the junction at each lane's end [m]."""
+        self.signal_group = np.full(len(town.lanes), -1, dtype=np.int64)
+        """Signal group controlling each lane's end (-1: none)."""
+        for lane_id, group in town.signal_of_lane.items():
+            self.signal_group[lane_id] = group
+        self.has_stop_sign = np.zeros(len(town.lanes), dtype=bool)
+        """Whether a stop sign governs each lane's end."""
+        for lane_id in town.stop_of_lane:
+            self.has_stop_sign[lane_id] = True
         d = np.diff(self.points, axis=0)
         seg_heading = np.arctan2(d[:, 1], d[:, 0])
         self.seg_heading = np.append(seg_heading, seg_heading[-1])

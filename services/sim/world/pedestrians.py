@@ -10,6 +10,7 @@ or stand still (a pedestrian waiting at the kerb).
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -35,9 +36,21 @@ class _Edge:
     b: int
     crosswalk: int = -1
 
+    def __post_init__(self) -> None:
+        # plain lists: scalar lookups in Python beat numpy calls per walker
+        self._s = [float(v) for v in self.s]
+        self._xy = [(float(p[0]), float(p[1])) for p in self.points]
+
     @property
     def length(self) -> float:
-        return float(self.s[-1])
+        return self._s[-1]
+
+    def at(self, s: float) -> tuple[float, float]:
+        i = min(max(bisect.bisect_right(self._s, s) - 1, 0), len(self._s) - 2)
+        s0, s1 = self._s[i], self._s[i + 1]
+        f = 0.0 if s1 <= s0 else min(max((s - s0) / (s1 - s0), 0.0), 1.0)
+        (x0, y0), (x1, y1) = self._xy[i], self._xy[i + 1]
+        return x0 + f * (x1 - x0), y0 + f * (y1 - y0)
 
 
 @dataclass
@@ -129,8 +142,8 @@ class Pedestrians:
         return w
 
     @staticmethod
-    def _pos(edge: _Edge, s: float) -> np.ndarray:
-        return np.array([np.interp(s, edge.s, edge.points[:, 0]), np.interp(s, edge.s, edge.points[:, 1])])
+    def _pos(edge: _Edge, s: float) -> tuple[float, float]:
+        return edge.at(s)
 
     def _crossing_clear(self, cw_id: int, t: float, signal_states: np.ndarray, vehicles: np.ndarray,
                         crossing_time_s: float) -> bool:
@@ -198,11 +211,11 @@ class Pedestrians:
             w.s = 0.0 if forward else self.edges[e].length
             edge = self.edges[e]
         step = w.speed_mps * dt
-        w.s = float(np.clip(w.s + (step if w.forward else -step), 0.0, edge.length))
-        p = self._pos(edge, w.s)
-        if np.hypot(p[0] - w.x, p[1] - w.y) > 1e-6:
-            w.yaw = math.atan2(p[1] - w.y, p[0] - w.x)
-        w.x, w.y = float(p[0]), float(p[1])
+        w.s = min(max(w.s + (step if w.forward else -step), 0.0), edge.length)
+        x, y = edge.at(w.s)
+        if abs(x - w.x) + abs(y - w.y) > 1e-6:
+            w.yaw = math.atan2(y - w.y, x - w.x)
+        w.x, w.y = x, y
         w.v = w.speed_mps
 
     def _choose_next(self, w: Walker) -> tuple[int, bool] | None:

@@ -199,7 +199,7 @@ class Crosswalk:
 class LaneIndex:
     """Grid index of lane centre segments for nearest-lane queries."""
 
-    CELL_M = 12.0
+    CELL_M = 6.0
     """Cell edge of the grid [m]."""
 
     def __init__(self, lanes: list[Lane]) -> None:
@@ -227,18 +227,26 @@ class LaneIndex:
                 for cy in range(lo[i, 1], hi[i, 1] + 1):
                     buckets.setdefault((cx, cy), []).append(i)
         self._cells = {k: np.array(v) for k, v in buckets.items()}
+        self._block_cache: dict[tuple[int, int, int], np.ndarray] = {}
 
     def candidates(self, x: float, y: float, radius_m: float) -> np.ndarray:
         """Segment indices whose cells lie within ``radius_m`` of (x, y)."""
         r = int(math.ceil(radius_m / self.CELL_M))
         cx, cy = int(math.floor(x / self.CELL_M)), int(math.floor(y / self.CELL_M))
+        cached = self._block_cache.get((cx, cy, r))
+        if cached is not None:
+            return cached
         found = [
             self._cells[key]
             for dx in range(-r, r + 1)
             for dy in range(-r, r + 1)
             if (key := (cx + dx, cy + dy)) in self._cells
         ]
-        return np.unique(np.concatenate(found)) if found else np.empty(0, int)
+        block = np.unique(np.concatenate(found)) if found else np.empty(0, int)
+        if len(self._block_cache) > 4096:
+            self._block_cache.clear()
+        self._block_cache[(cx, cy, r)] = block
+        return block
 
     def nearby(
         self, x: float, y: float, radius_m: float = 6.0
@@ -335,7 +343,12 @@ class Town:
         return (lane for lane in self.lanes if not lane.is_connector)
 
     def locate(
-        self, x: float, y: float, yaw: float | None = None, radius_m: float = 6.0
+        self,
+        x: float,
+        y: float,
+        yaw: float | None = None,
+        radius_m: float = 6.0,
+        near: list[tuple[int, float, float, float]] | None = None,
     ) -> tuple[int, float, float] | None:
         """Best lane for a pose: (lane id, s, offset), preferring aligned lanes.
 
@@ -343,7 +356,10 @@ class Town:
         used when nothing better is within reach.
         """
         best: tuple[float, tuple[int, float, float]] | None = None
-        for lane_id, s, offset, dist in self.index.nearby(x, y, radius_m):
+        candidates = self.index.nearby(x, y, radius_m) if near is None else near
+        for lane_id, s, offset, dist in candidates:
+            if dist > radius_m:
+                continue
             lane = self.lanes[lane_id]
             if dist > lane.width_m / 2 + 1.0 and best is not None:
                 continue

@@ -45,7 +45,7 @@ class SensorSpec:
     bev_m_per_px: float = 0.375
     bev_ego_row_px: int = 96
     bev_ego_col_px: int = 64
-    lidar_rays: int = 540
+    lidar_rays: int = 360
     lidar_range_m: float = 40.0
     lidar_noise_m: float = 0.03
     lidar_dropout: float = 0.02
@@ -109,28 +109,43 @@ class CameraImage:
     pixels: np.ndarray
 
 
-def cast(origin: np.ndarray, angles: np.ndarray, seg: np.ndarray, max_range: float) -> tuple[np.ndarray, np.ndarray]:
-    """Distance to the first segment along each ray, and its index (-1: none)."""
+def cast(
+    origin: np.ndarray,
+    angles: np.ndarray,
+    seg: np.ndarray,
+    max_range: float,
+    static: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """First segment along each ray: distance, index (-1: none) and, when
+    ``static`` flags are given, the distance to the first static segment."""
+    n = len(angles)
     if len(seg) == 0:
-        return np.full(len(angles), max_range, np.float32), np.full(len(angles), -1)
+        full = np.full(n, max_range, np.float32)
+        return full, np.full(n, -1), (full.copy() if static is not None else None)
     ox, oy = float(origin[0]), float(origin[1])
     dx = np.cos(angles).astype(np.float32)[:, None]
     dy = np.sin(angles).astype(np.float32)[:, None]
-    ax = seg[None, :, 0] - ox
-    ay = seg[None, :, 1] - oy
+    ax = seg[None, :, 0] - np.float32(ox)
+    ay = seg[None, :, 1] - np.float32(oy)
     ex = (seg[:, 2] - seg[:, 0])[None, :]
     ey = (seg[:, 3] - seg[:, 1])[None, :]
-    denom = dx * ey - dy * ex
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / denom
+        inv = 1.0 / (dx * ey - dy * ex)
         t = (ax * ey - ay * ex) * inv
         u = (ax * dy - ay * dx) * inv
-    valid = (u >= 0.0) & (u <= 1.0) & (t > 0.05) & (t < max_range)
-    t = np.where(valid, t, np.float32(np.inf))
+    t[~((u >= 0.0) & (u <= 1.0) & (t > 0.05) & (t < max_range))] = np.inf
     idx = np.argmin(t, axis=1)
-    best = t[np.arange(len(angles)), idx]
+    best = t[np.arange(n), idx]
     hit = np.isfinite(best)
-    return np.where(hit, best, max_range).astype(np.float32), np.where(hit, idx, -1)
+    dist = np.where(hit, best, max_range).astype(np.float32)
+    static_dist = None
+    if static is not None:
+        if static.any():
+            ts = t[:, static].min(axis=1)
+            static_dist = np.where(np.isfinite(ts), ts, max_range).astype(np.float32)
+        else:
+            static_dist = np.full(n, max_range, np.float32)
+    return dist, np.where(hit, idx, -1), static_dist
 
 
 class SensorRig:
@@ -141,22 +156,26 @@ class SensorRig:
         self.spec = spec
         self.rng = rng
         self.ground, self.ground_origin = ground_raster(town, spec.bev_m_per_px)
+        self._ground_flat = self.ground.reshape(-1)
         rows = np.arange(spec.bev_px)
         cols = np.arange(spec.bev_px)
         rr, cc = np.meshgrid(rows, cols, indexing="ij")
         # ego frame of each BEV pixel centre: x forward (up), y left
-        self.bev_x = (spec.bev_ego_row_px - rr - 0.5) * spec.bev_m_per_px
-        self.bev_y = (spec.bev_ego_col_px - cc - 0.5) * spec.bev_m_per_px
+        self.bev_x = ((spec.bev_ego_row_px - rr - 0.5) * spec.bev_m_per_px).astype(np.float32)
+        self.bev_y = ((spec.bev_ego_col_px - cc - 0.5) * spec.bev_m_per_px).astype(np.float32)
         self.ground_mask = np.hypot(self.bev_x, self.bev_y) <= spec.ground_range_m
         self.history: deque[np.ndarray] = deque(maxlen=spec.history_ticks + 1)
         self.ray_angles = np.linspace(-math.pi, math.pi, spec.lidar_rays, endpoint=False)
         half = math.radians(spec.camera_fov_deg) / 2
         self.cam_angles = np.linspace(half, -half, spec.camera_px)
         self._bev = np.zeros((3, spec.bev_px, spec.bev_px), np.uint8)
-        self.lamps = [
-            (g.id, lamp) for g in town.signal_groups for lamp in g.lamps
-        ]
-        self.signs = [stop.sign for stop in town.stop_signs]
+        poses = [lamp for g in town.signal_groups for lamp in g.lamps] + [s.sign for s in town.stop_signs]
+        self._device_pose = np.array(poses, float).reshape(-1, 3)
+        """Lamps and stop signs: x, y, facing yaw."""
+        self._device_group = np.array(
+            [g.id for g in town.signal_groups for _ in g.lamps] + [-1] * len(town.stop_signs), dtype=np.int64
+        )
+        """Signal group of each device (-1: a stop sign)."""
 
     def reset(self) -> None:
         self.history.clear()
@@ -166,8 +185,8 @@ class SensorRig:
         """Hit points of one sweep, world frame (H, 2)."""
         spec = self.spec
         angles = self.ray_angles + yaw
-        near = self._near_scene(scene, x, y, spec.lidar_range_m).segments
-        dist, idx = cast(np.array([x, y]), angles, near, spec.lidar_range_m)
+        near = self.near_scene(scene, x, y, spec.lidar_range_m).segments
+        dist, idx, _ = cast(np.array([x, y]), angles, near, spec.lidar_range_m)
         hit = idx >= 0
         keep = hit & (self.rng.random(len(angles)) > spec.lidar_dropout)
         d = dist[keep] + self.rng.normal(0.0, spec.lidar_noise_m, int(keep.sum()))
@@ -200,14 +219,16 @@ class SensorRig:
         self._splat(out[0], hits, x, y, yaw)
         self._splat(out[1], self.history[0], x, y, yaw)
         c, s = math.cos(yaw), math.sin(yaw)
-        wx = x + self.bev_x * c - self.bev_y * s
-        wy = y + self.bev_x * s + self.bev_y * c
-        gx = np.floor((wx - self.ground_origin[0]) / spec.bev_m_per_px).astype(np.int64)
-        gy = np.floor((wy - self.ground_origin[1]) / spec.bev_m_per_px).astype(np.int64)
+        res = spec.bev_m_per_px
+        gx = ((self.bev_x * c - self.bev_y * s) + (x - self.ground_origin[0])) / res
+        gy = ((self.bev_x * s + self.bev_y * c) + (y - self.ground_origin[1])) / res
+        ix = gx.astype(np.int32)
+        iy = gy.astype(np.int32)
         h, w = self.ground.shape
-        ok = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h) & self.ground_mask
-        ground = np.zeros_like(out[2])
-        ground[ok] = self.ground[gy[ok], gx[ok]]
+        ok = (gx >= 0) & (ix < w) & (gy >= 0) & (iy < h) & self.ground_mask
+        flat = np.where(ok, iy * w + ix, 0)
+        ground = self._ground_flat.take(flat)
+        ground[~ok] = 0
         out[2] = ground
         return out.copy()
 
@@ -216,29 +237,31 @@ class SensorRig:
         """Front, left and right strips, each (W, 4) float32."""
         spec = self.spec
         origin = np.array([x + spec.camera_forward_m * math.cos(yaw), y + spec.camera_forward_m * math.sin(yaw)])
-        near = self._near_scene(scene, origin[0], origin[1], spec.camera_range_m)
+        near = self.near_scene(scene, origin[0], origin[1], spec.camera_range_m)
+        mounts = np.radians(np.array(spec.camera_yaws_deg))
+        angles = (self.cam_angles[None, :] + (yaw + mounts)[:, None]).reshape(-1)
+        dist, idx, static_depth = cast(origin, angles, near.segments, spec.camera_range_m, near.static)
+        assert static_depth is not None
+        hit = idx >= 0
+        rgb = np.where(hit[:, None], near.colours[np.maximum(idx, 0)], SKY)
+        if hit.any():
+            seg = near.segments[np.maximum(idx, 0)]
+            normal = np.arctan2(seg[:, 3] - seg[:, 1], seg[:, 2] - seg[:, 0]) + math.pi / 2
+            shade = (0.55 + 0.45 * np.abs(np.cos(normal - angles))).astype(np.float32)
+            rgb = np.where(hit[:, None], rgb * shade[:, None], rgb)
+        w = spec.camera_px
         strips = []
-        for mount in spec.camera_yaws_deg:
-            axis = yaw + math.radians(mount)
-            angles = self.cam_angles + axis
-            dist, idx = cast(origin, angles, near.segments, spec.camera_range_m)
-            pixels = np.empty((spec.camera_px, 4), np.float32)
-            hit = idx >= 0
-            rgb = np.where(hit[:, None], near.colours[np.maximum(idx, 0)], SKY)
-            if hit.any():
-                seg = near.segments[np.maximum(idx, 0)]
-                normal = np.arctan2(seg[:, 3] - seg[:, 1], seg[:, 2] - seg[:, 0]) + math.pi / 2
-                shade = 0.55 + 0.45 * np.abs(np.cos(normal - angles))
-                rgb = np.where(hit[:, None], rgb * shade[:, None].astype(np.float32), rgb)
-            pixels[:, :3] = rgb
-            pixels[:, 3] = dist
-            static_depth = self._static_depth(origin, angles, near, dist, idx)
-            self._overlay_devices(pixels, origin, axis, static_depth, signal_states)
+        for k, mount in enumerate(mounts):
+            pixels = np.empty((w, 4), np.float32)
+            pixels[:, :3] = rgb[k * w : (k + 1) * w]
+            pixels[:, 3] = dist[k * w : (k + 1) * w]
+            self._overlay_devices(pixels, origin, yaw + float(mount), static_depth[k * w : (k + 1) * w], signal_states)
             strips.append(pixels)
         return strips
 
     @staticmethod
-    def _near_scene(scene: Scene, x: float, y: float, radius: float) -> Scene:
+    def near_scene(scene: Scene, x: float, y: float, radius: float) -> Scene:
+        """The part of ``scene`` whose segments come within ``radius`` (box test)."""
         seg = scene.segments
         if len(seg) == 0:
             return scene
@@ -249,42 +272,34 @@ class SensorRig:
         near = (hi_x > x - radius) & (lo_x < x + radius) & (hi_y > y - radius) & (lo_y < y + radius)
         return Scene(seg[near], scene.colours[near], scene.static[near])
 
-    def _static_depth(self, origin: np.ndarray, angles: np.ndarray, near: Scene, dist: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        hit_static = (idx >= 0) & near.static[np.maximum(idx, 0)]
-        if hit_static.all():
-            return dist
-        d, _ = cast(origin, angles, near.segments[near.static], self.spec.camera_range_m)
-        return np.where(hit_static, dist, d)
-
     def _overlay_devices(
         self, pixels: np.ndarray, origin: np.ndarray, axis: float, static_depth: np.ndarray, signal_states: np.ndarray
     ) -> None:
+        if len(self._device_pose) == 0:
+            return
         half = math.radians(self.spec.camera_fov_deg) / 2
         w = self.spec.camera_px
-        devices: list[tuple[np.ndarray, list[np.ndarray]]] = []
-        for group, lamp in self.lamps:
-            devices.append((lamp, [LAMP_RGB[SignalState(int(signal_states[group]))]] * 2))
-        for sign in self.signs:
-            devices.append((sign, [STOP_RED, STOP_WHITE, STOP_RED]))
-        for pose, pattern in devices:
-            dx, dy = pose[0] - origin[0], pose[1] - origin[1]
-            d = math.hypot(dx, dy)
-            if d > LAMP_RANGE_M or d < 1.0:
-                continue
-            bearing = math.atan2(dy, dx)
-            rel = (bearing - axis + math.pi) % (2 * math.pi) - math.pi
-            if abs(rel) > half:
-                continue
-            facing = (pose[2] - (bearing + math.pi) + math.pi) % (2 * math.pi) - math.pi
-            if abs(facing) > LAMP_VIEW_RAD:
-                continue
-            col = int(round((half - rel) / (2 * half) * (w - 1)))
+        rel = self._device_pose[:, :2] - origin
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        bearing = np.arctan2(rel[:, 1], rel[:, 0])
+        off_axis = (bearing - axis + math.pi) % (2 * math.pi) - math.pi
+        facing = (self._device_pose[:, 2] - bearing + 2 * math.pi) % (2 * math.pi) - math.pi
+        seen = (dist < LAMP_RANGE_M) & (dist > 1.0) & (np.abs(off_axis) <= half) & (np.abs(facing) <= LAMP_VIEW_RAD)
+        for k in np.flatnonzero(seen):
+            group = self._device_group[k]
+            if group >= 0:
+                colour = LAMP_RGB[SignalState(int(signal_states[group]))]
+                pattern = [colour, colour]
+            else:
+                pattern = [STOP_RED, STOP_WHITE, STOP_RED]
+            d = float(dist[k])
+            col = int(round((half - float(off_axis[k])) / (2 * half) * (w - 1)))
             width = max(len(pattern), int(round(math.atan2(0.8, d) / (2 * half) * w)))
             start = col - width // 2
-            for k in range(width):
-                c = start + k
+            for j in range(width):
+                c = start + j
                 if 0 <= c < w and d < static_depth[c]:
-                    pixels[c, :3] = pattern[min(k * len(pattern) // width, len(pattern) - 1)]
+                    pixels[c, :3] = pattern[min(j * len(pattern) // width, len(pattern) - 1)]
                     pixels[c, 3] = d
 
     # -- proprioception ------------------------------------------------------------

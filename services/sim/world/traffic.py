@@ -53,6 +53,8 @@ STOP_SIGN_WAIT_S = 1.0
 STUCK_RESPAWN_S = 40.0
 """A background car standing still this long (not at a signal) is respawned."""
 JUNCTION_STUCK_RESPAWN_S = 20.0
+LANE_CHANGE_AFTER_JUNCTION_M = 25.0
+"""No lane change closer than this to the start of a lane (cars leaving the junction)."""
 STATIC_WAIT_RESPAWN_S = 6.0
 """A background car standing this long behind a static obstacle leaves."""
 
@@ -65,7 +67,7 @@ class VehicleMode:
     PARKED = 2
 
 
-@dataclass
+@dataclass(slots=True)
 class Occupant:
     """An actor on a lane, as right-of-way checks see it."""
 
@@ -136,9 +138,13 @@ class Traffic:
         self.static_ids: set[int] = set()
         """Actor ids of static obstacles (parked, broken down, props)."""
         self.blocker = np.full(n, -1, dtype=np.int64)
+        self.denial: dict[int, str] = {}
+        """Why each car was last refused entry to a junction (diagnostics)."""
+        self.lateral = np.zeros(n)
+        """Offset of each car from its lane centre, left positive [m] (large mid lane change)."""
         self.static_wait_s = np.zeros(n)
         self.respawns = 0
-        self.collisions_npc = 0
+        self._tick = 0
 
     # -- slots ---------------------------------------------------------------
     @property
@@ -185,6 +191,7 @@ class Traffic:
         self.wheelbase[i] = max(length * 0.6, 1.0)
         self.flags[i] = flags
         self.lane_offset[i] = lateral_m
+        self.lateral[i] = lateral_m
         self.speed_override[i] = np.nan
         self.accel_override[i] = np.nan
         self.stopped_at[i] = np.nan
@@ -261,20 +268,34 @@ class Traffic:
         return lane, s_on
 
     def predicted(self, drive: np.ndarray, horizons_s: tuple[float, ...] = (1.0, 2.0)) -> Footprints:
-        """Where moving cars will be after ``horizons_s``, along their paths."""
-        moving = drive[self.v[drive] > 1.0]
+        """Where moving cars in or near a junction will be after ``horizons_s``.
+
+        Elsewhere cars follow each other in lanes, which the present
+        footprints already cover; predictions matter where paths cross.
+        """
+        lane = self.lane[drive]
+        nxt = self.path[drive, 0]
+        near_junction = self.table.is_connector[lane] | (
+            self.table.is_connector[np.maximum(nxt, 0)] & (nxt >= 0) & (self.table.length[lane] - self.s[drive] < 35.0)
+        )
+        moving = drive[(self.v[drive] > 1.0) & near_junction]
         if len(moving) == 0:
             return footprints(np.zeros(0, np.int64), *(np.zeros(0),) * 6)
-        parts = []
-        for horizon in horizons_s:
-            lane, s = self.along(moving, (self.v[moving] * horizon)[:, None])
-            p, h = self.table.pose(lane[:, 0], s[:, 0])
-            f = footprints(self.aid[moving], p[:, 0], p[:, 1], h, self.v[moving], self.length[moving], self.width[moving])
-            f.time_s = np.full(len(f.radii), horizon)
-            parts.append(f)
-        return Footprints.join(*parts)
+        h = np.array(horizons_s)
+        lane, s = self.along(moving, self.v[moving][:, None] * h[None, :])  # (m, H)
+        p, yaw = self.table.pose(lane.reshape(-1), s.reshape(-1))
+        rep = lambda a: np.repeat(a, len(h))  # noqa: E731 - row-major (vehicle, horizon)
+        f = footprints(rep(self.aid[moving]), p[:, 0], p[:, 1], yaw, rep(self.v[moving]),
+                       rep(self.length[moving]), rep(self.width[moving]))
+        per = np.maximum(1, np.ceil(rep(self.length[moving]) / np.maximum(rep(self.width[moving]), 0.1))).astype(int)
+        f.time_s = np.repeat(np.tile(h, len(moving)), per)
+        return f
 
     # -- junction permission -------------------------------------------------
+    def _deny(self, i: int, reason: str) -> bool:
+        self.denial[i] = reason
+        return False
+
     def _may_enter(
         self, i: int, conn_id: int, stop_dist: float, t: float, occupancy: dict[int, list[Occupant]],
         signal_states: np.ndarray,
@@ -291,20 +312,20 @@ class Traffic:
         if group is not None:
             state = signal_states[group]
             if state == SignalState.RED:
-                return False
+                return self._deny(i, "red light")
             if state == SignalState.YELLOW and stop_dist > max(2.0, v * 1.0):
-                return False
+                return self._deny(i, "yellow light")
         if lane_id in town.stop_of_lane:
             if math.isnan(self.stopped_at[i]) or t - self.stopped_at[i] < STOP_SIGN_WAIT_S:
-                return False
+                return self._deny(i, "stop sign")
         # room at the exit and no queue inside
         exit_lane = conn.successors[0]
         for occ in occupancy.get(exit_lane, ()):
             if occ.s - occ.length / 2 < self.length[i] + 4.0 and occ.v < 2.0:
-                return False
+                return self._deny(i, f"exit blocked by {occ.key}")
         for occ in occupancy.get(conn_id, ()):
             if occ.v < 1.0:
-                return False
+                return self._deny(i, f"queue in the junction ({occ.key})")
         my_road = town.lanes[lane_id].road_id
         minor = junction.control in (JunctionControl.MINOR_STOP, JunctionControl.PRIORITY, JunctionControl.MERGE) and (
             bool(junction.major_roads) and my_road not in junction.major_roads
@@ -324,10 +345,11 @@ class Traffic:
                 if occ.s - occ.length / 2 > b1 + 0.5:
                     continue  # already past the zone
                 if occ.s + occ.length / 2 > b0 - 1.0:
-                    return False  # inside the zone now
-                t_other = (b0 - occ.s - occ.length / 2) / max(occ.v, 0.5)
+                    return self._deny(i, f"{occ.key} inside conflict zone on {other}")
+                v_other = min(town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps)
+                t_other = time_to_cover(b0 - occ.s - occ.length / 2, occ.v, v_other)
                 if t_other < t_out + WINDOW_MARGIN_S:
-                    return False
+                    return self._deny(i, f"{occ.key} about to cross on {other}")
             for pred in town.lanes[other].predecessors:
                 for occ in occupancy.get(pred, ()):
                     if occ.key == i:
@@ -341,13 +363,15 @@ class Traffic:
                         priority = occ.priority
                     if not priority:
                         continue
+                    # cars pull away from a standstill: time them accelerating
                     remaining = town.lanes[pred].length - occ.s - occ.length / 2
-                    t_other_in = (remaining + b0) / max(occ.v, 1.0)
-                    t_other_out = (remaining + b1 + occ.length) / max(occ.v, 1.0)
+                    v_other = min(town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps)
+                    t_other_in = time_to_cover(remaining + b0, occ.v, v_other)
+                    t_other_out = time_to_cover(remaining + b1 + occ.length, occ.v, v_other)
                     if t_other_in > PRIORITY_HORIZON_S and not (occ.key >= 0 and self.flags[occ.key] & FLAG_GRANTED):
                         continue
                     if t_other_in < t_out + WINDOW_MARGIN_S and t_in < t_other_out + WINDOW_MARGIN_S:
-                        return False
+                        return self._deny(i, f"{occ.key} has right of way on {other}")
         return True
 
     def _has_priority(
@@ -361,6 +385,11 @@ class Traffic:
             group = town.signal_of_lane.get(j_lane)
             if group is None or signal_states[group] == SignalState.RED:
                 return False
+            if signal_states[group] == SignalState.YELLOW:
+                # on yellow only a car too close to stop still comes (left turners clear then)
+                remaining = self.table.stop_s[j_lane] - self.s[j] - self.length[j] / 2
+                if remaining > self.v[j] ** 2 / (2 * 4.0) + 1.0:
+                    return False
             return my_conn.turn is TurnKind.LEFT and town.lanes[other_conn].turn is not TurnKind.LEFT
         if control is JunctionControl.ALL_WAY_STOP:
             tj, ti = self.stopped_at[j], self.stopped_at[i]
@@ -379,6 +408,7 @@ class Traffic:
         ego_xy: np.ndarray,
     ) -> None:
         """Advance every driving vehicle by ``dt``."""
+        self._tick += 1
         drive = np.flatnonzero(self.mode == VehicleMode.DRIVE)
         if len(drive) == 0:
             return
@@ -402,9 +432,18 @@ class Traffic:
         override = ~np.isnan(self.speed_override[drive])
         v0 = np.where(override, np.minimum(v0, self.speed_override[drive]), v0)
         # junction entries
+        v = self.v[drive]
         stop_gap = np.full(n, np.inf)
-        for k, i in enumerate(drive):
-            stop_gap[k] = self._junction_gate(int(i), t, occupancy, signal_states)
+        # only cars on a lane that ends at a junction they are about to enter
+        nxt = self.path[drive, 0]
+        approaching = ~self.table.is_connector[self.lane[drive]] & (nxt >= 0)
+        approaching &= self.table.is_connector[np.maximum(nxt, 0)]
+        remaining = self.table.stop_s[self.lane[drive]] - self.s[drive] - self.length[drive] / 2
+        approaching &= remaining < v * v / (2 * 2.5) + APPROACH_MARGIN_M + 1.0
+        # a car queued behind another that stops before the line has nothing to ask yet
+        approaching &= gap > remaining - 1.0
+        self.flags[drive[~approaching]] &= ~FLAG_GRANTED
+        stop_gap = self._junction_gates(drive, approaching, remaining, v, t, occupancy, signal_states)
         use_stop = stop_gap < gap
         gap = np.where(use_stop, stop_gap, gap)
         lead_v = np.where(use_stop, 0.0, lead_v)
@@ -426,43 +465,59 @@ class Traffic:
         self.s[drive] += 0.5 * (v + v_new) * dt
         self._advance_lanes(drive)
         c, h = self.table.pose(self.lane[drive], self.s[drive])
-        correction = (self.x[drive] - c[:, 0]) * np.cos(h) + (self.y[drive] - c[:, 1]) * np.sin(h)
+        dx, dy = self.x[drive] - c[:, 0], self.y[drive] - c[:, 1]
+        correction = dx * np.cos(h) + dy * np.sin(h)
         self.s[drive] = np.maximum(self.s[drive] + correction, 0.0)
+        self.lateral[drive] = -dx * np.sin(h) + dy * np.cos(h)
         self._advance_lanes(drive)
         self._lane_changes(drive, dt, occupancy)
         self._bookkeeping(drive, dt, t, ego_xy)
 
-    def _junction_gate(self, i: int, t: float, occupancy: dict[int, list[Occupant]], signal_states: np.ndarray) -> float:
-        """Gap to a virtual stop at the junction entry, inf when free to go."""
-        lane = self.town.lanes[int(self.lane[i])]
-        nxt = int(self.path[i, 0])
-        if lane.is_connector or nxt < 0 or not self.town.lanes[nxt].is_connector:
-            self.flags[i] &= ~FLAG_GRANTED
-            return math.inf
-        stop_s = lane.stop_s_m if lane.stop_s_m is not None else lane.length
-        front = self.s[i] + self.length[i] / 2
-        stop_dist = stop_s - front
-        v = float(self.v[i])
-        if lane.id in self.town.stop_of_lane and math.isnan(self.stopped_at[i]) and v < 0.3 and -1.5 < stop_dist < 3.0:
-            self.stopped_at[i] = t
-        approach = v * v / (2 * 2.5) + APPROACH_MARGIN_M
-        if stop_dist > approach:
-            return math.inf
-        granted = bool(self.flags[i] & FLAG_GRANTED)
-        if granted:
-            group = self.town.signal_of_lane.get(lane.id)
-            braking = v * v / (2 * 4.0) + 1.0
-            if (group is not None and signal_states[group] == SignalState.RED and stop_dist > braking
-                    and not self.flags[i] & FLAG_RUNS_RED):
-                self.flags[i] &= ~FLAG_GRANTED
-                granted = False
-        if not granted and stop_dist > -2.0:
-            if self._may_enter(i, nxt, max(stop_dist, 0.0), t, occupancy, signal_states):
+    def _junction_gates(
+        self,
+        drive: np.ndarray,
+        approaching: np.ndarray,
+        remaining: np.ndarray,
+        v: np.ndarray,
+        t: float,
+        occupancy: dict[int, list[Occupant]],
+        signal_states: np.ndarray,
+    ) -> np.ndarray:
+        """Gap to a virtual stop at each car's junction entry (inf: free to go).
+
+        Red lights, unserved stop signs and held grants are decided for all
+        cars at once; only cars that may go are checked one by one.
+        """
+        gap = np.full(len(drive), np.inf)
+        lane = self.lane[drive]
+        runs_red = (self.flags[drive] & FLAG_RUNS_RED) != 0
+        group = self.table.signal_group[lane]
+        state = np.where(group >= 0, signal_states[np.maximum(group, 0)] if len(signal_states) else 0, -1)
+        red = (state == int(SignalState.RED)) & ~runs_red
+        stop_lane = self.table.has_stop_sign[lane]
+        arrived = stop_lane & np.isnan(self.stopped_at[drive]) & (v < 0.3) & (remaining > -1.5) & (remaining < 3.0)
+        self.stopped_at[drive[arrived]] = t
+        granted = (self.flags[drive] & FLAG_GRANTED) != 0
+        rescind = granted & red & (remaining > v * v / (2 * 4.0) + 1.0)
+        self.flags[drive[rescind]] &= ~FLAG_GRANTED
+        granted &= ~rescind
+        unserved = stop_lane & ~runs_red & (np.isnan(self.stopped_at[drive]) | (t - self.stopped_at[drive] < STOP_SIGN_WAIT_S))
+        hold = approaching & ~granted & (red | unserved)
+        gap[hold] = np.maximum(remaining[hold], 0.0)
+        # far from the line a refusal stands for a few ticks before it is asked again
+        due = (remaining < 6.0) | ((self._tick + drive) % 3 == 0)
+        ask = approaching & ~granted & ~hold & (remaining > -2.0)
+        # past the line without right of way: wait where it is
+        late = approaching & ~granted & ~hold & ~ask
+        gap[late] = 0.0
+        for k in np.flatnonzero(ask):
+            i = int(drive[k])
+            if due[k] and self._may_enter(i, int(self.path[i, 0]), max(float(remaining[k]), 0.0), t, occupancy,
+                                          signal_states):
                 self.flags[i] |= FLAG_GRANTED
-                granted = True
-        if granted:
-            return math.inf
-        return max(stop_dist, 0.0)
+            else:
+                gap[k] = max(float(remaining[k]), 0.0)
+        return gap
 
     def _advance_lanes(self, drive: np.ndarray) -> None:
         over = drive[self.s[drive] > self.table.length[self.lane[drive]]]
@@ -493,7 +548,8 @@ class Traffic:
             if self.flags[i] & (FLAG_NO_LANE_CHANGE | FLAG_GRANTED) or self.v[i] < 1.0:
                 continue
             lane = self.town.lanes[int(self.lane[i])]
-            if lane.is_connector or self.s[i] > lane.length - 30.0 or self.s[i] < 5.0:
+            # not just after a junction (cars still coming out of it) nor just before one
+            if lane.is_connector or self.s[i] > lane.length - 30.0 or self.s[i] < LANE_CHANGE_AFTER_JUNCTION_M:
                 continue
             current = self._lane_accel(i, int(lane.id), occupancy)
             best, best_gain = -1, 0.3
@@ -532,10 +588,15 @@ class Traffic:
     def _lane_accel_after(self, i: int, lane: int, occupancy: dict[int, list[Occupant]]) -> tuple[float, float, bool]:
         new_acc = self._lane_accel(i, lane, occupancy)
         follower, f_gap = None, math.inf
-        for occ in occupancy.get(lane, ()):
-            if occ.key == i or occ.s > self.s[i]:
+        # followers on the target lane and on the connectors feeding it
+        behind = [(occ, occ.s) for occ in occupancy.get(lane, ())]
+        for pred in self.town.lanes[lane].predecessors:
+            length = self.table.length[pred]
+            behind += [(occ, occ.s - length) for occ in occupancy.get(pred, ())]
+        for occ, s_occ in behind:
+            if occ.key == i or s_occ > self.s[i]:
                 continue
-            d = self.s[i] - occ.s - (occ.length + self.length[i]) / 2
+            d = self.s[i] - s_occ - (occ.length + self.length[i]) / 2
             if d < f_gap:
                 follower, f_gap = occ, d
         if follower is None:

@@ -136,6 +136,7 @@ class World:
         self._next_aid = 100
         self.t = 0.0
         self.tick = 0
+        self._actors_now: dict[str, np.ndarray] | None = None
         start = self.route.dense[0]
         self.ego = Ego(float(start[0]), float(start[1]), self.route.heading_at(0.5))
         self._prev_pose = (self.ego.x, self.ego.y, self.ego.yaw)
@@ -164,9 +165,8 @@ class World:
         self._signals = self._signal_states()
         self._stop_target: int | None = None
         self._stop_centres = np.array([s.trigger.mean(axis=0) for s in self.town.stop_signs]).reshape(-1, 2)
-        self._line_centres = [
-            (g.id, line) for g in self.town.signal_groups for line in g.stop_lines
-        ]
+        self._lines = [(g.id, line) for g in self.town.signal_groups for line in g.stop_lines]
+        self._line_mid = np.array([line.mean(axis=0) for _, line in self._lines]).reshape(-1, 2)
         self.events: list[WorldEvent] = []
 
     # -- ids and spawning ------------------------------------------------------------
@@ -307,7 +307,8 @@ class World:
         return states
 
     def _locate_ego(self) -> None:
-        found = self.town.locate(self.ego.x, self.ego.y, self.ego.yaw)
+        self._near_ego = self.town.index.nearby(self.ego.x, self.ego.y, 6.0)
+        found = self.town.locate(self.ego.x, self.ego.y, self.ego.yaw, near=self._near_ego)
         if found is None:
             self.ego_lane, self.ego_s = -1, 0.0
         else:
@@ -368,10 +369,18 @@ class World:
         tr = self.traffic
         occ: dict[int, list[Occupant]] = {}
         idx = np.flatnonzero(tr.active & (tr.lane >= 0))
+        lanes = self.town.lanes
         for i in idx:
-            occ.setdefault(int(tr.lane[i]), []).append(
-                Occupant(int(i), float(tr.s[i]), float(tr.v[i]), float(tr.length[i]), next_lane=int(tr.path[i, 0]))
-            )
+            lane_id = int(tr.lane[i])
+            here = Occupant(int(i), float(tr.s[i]), float(tr.v[i]), float(tr.length[i]), next_lane=int(tr.path[i, 0]))
+            occ.setdefault(lane_id, []).append(here)
+            # a car changing lanes still fills the lane it is leaving
+            lateral = float(tr.lateral[i])
+            if abs(lateral) > 1.0:
+                lane = lanes[lane_id]
+                side, same = (lane.left_id, lane.left_same_direction) if lateral > 0 else (lane.right_id, lane.right_same_direction)
+                if side >= 0 and same:
+                    occ.setdefault(side, []).append(here)
         if self.ego_lane >= 0:
             nxt = self._next_conn.get(self.ego_lane, -1)
             occ.setdefault(self.ego_lane, []).append(
@@ -385,6 +394,7 @@ class World:
         if self.ended is not None:
             return []
         self.events = []
+        self._actors_now = None
         dt = self.dt
         self._apply_control(control)
         self._locate_ego()
@@ -413,6 +423,7 @@ class World:
         ]
         self.peds.step(dt, self.t, self._signals, vehicles)
         actors = self._actors()
+        self._actors_now = actors
         self.physics.sync(actors["ids"], actors["kinds"], actors["x"], actors["y"], actors["yaw"],
                           actors["length"], actors["width"], EGO_ID)
         contacts = self.physics.step(dt)
@@ -444,13 +455,14 @@ class World:
 
     # -- infractions and score ---------------------------------------------------------
     def _red_light_crossed(self) -> str | None:
+        if not self._lines:
+            return None
         px, py, pyaw = self._prev_pose
         e = self.ego
-        for gid, line in self._line_centres:
+        near = np.flatnonzero(np.hypot(self._line_mid[:, 0] - e.x, self._line_mid[:, 1] - e.y) <= DISTANCE_LIGHT_M)
+        for k in near:
+            gid, line = self._lines[int(k)]
             if self._signals[gid] != int(SignalState.RED):
-                continue
-            c = line.mean(axis=0)
-            if math.hypot(c[0] - e.x, c[1] - e.y) > DISTANCE_LIGHT_M:
                 continue
             if tail_crosses_stop_line(e.x, e.y, e.yaw, px, py, pyaw, e.length / 2, line[0], line[1]):
                 return f"light-{gid}"
@@ -478,7 +490,7 @@ class World:
 
     def _lane_flags(self) -> tuple[bool, bool]:
         e = self.ego
-        near = self.town.index.nearby(e.x, e.y, 8.0)
+        near = self._near_ego
         if not near:
             return True, False
         lane_id, s, _off, dist = near[0]
@@ -517,12 +529,13 @@ class World:
 
     # -- outputs -----------------------------------------------------------------------
     def dynamic_scene(self, actors: dict[str, np.ndarray]) -> Scene:
+        """Boxes of every moving actor but the ego (props are in the static scene)."""
         keep = actors["ids"] != EGO_ID
         keep &= actors["kinds"] != int(ActorKind.STATIC)
         corners = box_corners(actors["x"][keep], actors["y"][keep], actors["yaw"][keep],
                               actors["length"][keep], actors["width"][keep])
-        colours = self._actor_colours(actors)[keep]
-        return Scene.boxes(corners, colours, False)
+        colours = actors["colours"] if "colours" in actors else self._actor_colours(actors)
+        return Scene.boxes(corners, colours[keep], False)
 
     def _actor_colours(self, actors: dict[str, np.ndarray]) -> np.ndarray:
         tr = self.traffic
@@ -533,17 +546,25 @@ class World:
             parts.append(np.array([p["colour"] for p in self.props], np.float32))
         return np.vstack(parts)
 
+    def _current_actors(self) -> dict[str, np.ndarray]:
+        return self._actors_now if self._actors_now is not None else self._actors()
+
     def read_sensors(self) -> SensorReading:
         """The ego's sensors now (advances the LiDAR history)."""
-        actors = self._actors()
-        scene = Scene.join(self._scene_static, self.dynamic_scene(actors))
+        actors = self._current_actors()
         e = self.ego
+        spec = self.config.sensors
+        radius = max(spec.lidar_range_m, spec.camera_range_m + spec.camera_forward_m)
+        near = np.hypot(actors["x"] - e.x, actors["y"] - e.y) < radius + 10.0
+        local = {k: (v[near] if k != "slots" else v) for k, v in actors.items()}
+        local["colours"] = self._actor_colours(actors)[near]
+        scene = Scene.join(SensorRig.near_scene(self._scene_static, e.x, e.y, radius), self.dynamic_scene(local))
         bev = self.sensors.bev(e.x, e.y, e.yaw, scene)
         cams = self.sensors.cameras(e.x, e.y, e.yaw, scene, self._signals)
         return SensorReading(bev=bev, cameras=cams, speed_mps=e.v, gnss=self.sensors.gnss(e.x, e.y, e.yaw))
 
     def truth(self) -> TruthState:
-        actors = self._actors()
+        actors = self._current_actors()
         keep = actors["ids"] != EGO_ID
         tr = self.traffic
         slots = actors["slots"]
