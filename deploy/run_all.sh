@@ -1,14 +1,24 @@
 #!/usr/bin/env bash
 # Start the stack on this host and run the default evaluation.
-# Sets up .venv if missing; stops everything on exit or Ctrl-C.
+# Sets up .venv if missing; stops everything on exit or Ctrl-C and leaves
+# no process behind. Environment:
+#   LEAD_ROUTES  route file (default routes/dev.yaml)
+#   LEAD_AGENT   who drives (default expert)
+#   LEAD_OUT     results folder (default runs/run_all-<time>)
+#   LEAD_PORT    router port on 127.0.0.1 (default: a free one)
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/_venv.sh"
 lead_ensure_venv
 cd "$ROOT"
 
-LEAD="$VENV/bin/lead"
-ROUTER="${LEAD_ROUTER:-tcp/127.0.0.1:7447}"
-LOGS="${LEAD_LOGS:-$ROOT/runs/logs}"
+PY="$VENV/bin/python"
+ROUTES="${LEAD_ROUTES:-routes/dev.yaml}"
+AGENT="${LEAD_AGENT:-expert}"
+OUT="${LEAD_OUT:-runs/run_all-$(date +%Y%m%d-%H%M%S)}"
+PORT="${LEAD_PORT:-$("$PY" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}"
+ENDPOINT="tcp/127.0.0.1:$PORT"
+RUN="run$$"
+LOGS="$OUT/logs"
 mkdir -p "$LOGS"
 pids=()
 
@@ -24,16 +34,25 @@ cleanup() {
 trap cleanup EXIT
 trap 'exit 130' INT TERM
 
-start() {  # start NAME ARGS...: run `lead ARGS` in the background, log to $LOGS/NAME.log
-  local name="$1"; shift
-  "$LEAD" "$@" >"$LOGS/$name.log" 2>&1 &
+start() {  # start NAME READY-TEXT ARGS...: run `lead ARGS` in the background, wait until it is ready
+  local name="$1" ready="$2"; shift 2
+  "$PY" -m services.lead "$@" >"$LOGS/$name.log" 2>&1 &
   pids+=("$!")
-  echo "started $name (pid $!, log $LOGS/$name.log)"
+  for _ in $(seq 600); do
+    grep -q "$ready" "$LOGS/$name.log" 2>/dev/null && { echo "started $name (pid $!)"; return 0; }
+    kill -0 "$!" 2>/dev/null || break
+    sleep 0.1
+  done
+  echo "$name did not start; see $LOGS/$name.log" >&2
+  tail -n 20 "$LOGS/$name.log" >&2 || true
+  exit 1
 }
 
-start router router --listen "$ROUTER"
-for _ in $(seq 100); do grep -q "router ready" "$LOGS/router.log" 2>/dev/null && break; sleep 0.1; done
-grep -q "router ready" "$LOGS/router.log" || { echo "router did not start; see $LOGS/router.log" >&2; exit 1; }
+session=(--connect "$ENDPOINT" --run "$RUN" --log-json)
+start router "router ready" router --listen "$ENDPOINT"
+start sim "sim ready" sim "${session[@]}"
+start "$AGENT" "$AGENT ready" "$AGENT" "${session[@]}"
 
-echo "router listening on $ROUTER; press Ctrl-C to stop"
-wait "${pids[0]}"
+echo "driving $ROUTES with the $AGENT (results in $OUT)"
+"$PY" -m services.lead eval --join --connect "$ENDPOINT" --run "$RUN" \
+  --routes "$ROUTES" --agent "$AGENT" --out "$OUT"

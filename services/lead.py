@@ -15,9 +15,19 @@ __all__ = ["COMMANDS", "main"]
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("services.common.router", "run a Zenoh router (one per host)"),
-    "sim": ("services.sim.main", "run the world service; `lead sim render` draws a town"),
+    "sim": (
+        "services.sim.main",
+        "run the world service; `lead sim render` draws a town",
+    ),
     "expert": ("services.sim.expert_main", "drive routes with the privileged expert"),
-    "eval": ("services.eval.main", "drive every route of a file and score it like Leaderboard 1.0"),
+    "eval": (
+        "services.eval.main",
+        "drive every route of a file and score it like Leaderboard 1.0",
+    ),
+    "bench": (
+        "services.eval.bench",
+        "print this machine's performance figures as JSON",
+    ),
 }
 """Command -> (module with ``main(argv)``, one-line help)."""
 

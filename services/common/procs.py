@@ -7,6 +7,7 @@ leaves no process behind, even when interrupted.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -35,11 +36,15 @@ class ProcessGroup:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
 
-    def start_lead(self, name: str, *args: str, env: dict[str, str] | None = None) -> Child:
-        """Run ``python -m services.lead ARGS`` with output in ``<log_dir>/<name>.log``."""
+    def start_lead(
+        self, name: str, *args: str, env: dict[str, str] | None = None
+    ) -> Child:
+        """Run ``python -m services.lead ARGS``, output in ``<log_dir>/<name>.log``."""
         return self.start(name, [sys.executable, "-m", "services.lead", *args], env=env)
 
-    def start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Child:
+    def start(
+        self, name: str, argv: list[str], env: dict[str, str] | None = None
+    ) -> Child:
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "wb")  # noqa: SIM115 - closed in stop_all
         proc = subprocess.Popen(
@@ -55,7 +60,7 @@ class ProcessGroup:
         return child
 
     def wait_ready(self, child: Child, marker: str, timeout_s: float = 60.0) -> None:
-        """Wait until ``marker`` appears in the child's log; raise if it dies or times out."""
+        """Wait for ``marker`` in the child's log; raise if it dies or times out."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             try:
@@ -65,9 +70,14 @@ class ProcessGroup:
             if marker in text:
                 return
             if child.proc.poll() is not None:
-                raise RuntimeError(f"{child.name} exited ({child.proc.returncode}); see {child.log_path}:\n{text[-2000:]}")
+                raise RuntimeError(
+                    f"{child.name} exited ({child.proc.returncode}); "
+                    f"see {child.log_path}:\n{text[-2000:]}"
+                )
             time.sleep(0.05)
-        raise RuntimeError(f"{child.name} not ready after {timeout_s:.0f} s; see {child.log_path}")
+        raise RuntimeError(
+            f"{child.name} not ready after {timeout_s:.0f} s; see {child.log_path}"
+        )
 
     def alive(self) -> list[str]:
         return [c.name for c in self.children if c.proc.poll() is None]
@@ -76,20 +86,16 @@ class ProcessGroup:
         """SIGTERM every child, wait up to ``grace_s``, SIGKILL the rest."""
         for child in reversed(self.children):
             if child.proc.poll() is None:
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.killpg(child.proc.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
         deadline = time.monotonic() + grace_s
         for child in self.children:
             remaining = max(0.0, deadline - time.monotonic())
             try:
                 child.proc.wait(timeout=remaining)
             except subprocess.TimeoutExpired:
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.killpg(child.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
                 child.proc.wait(timeout=5.0)
             child.log.close()
         self.children.clear()

@@ -26,7 +26,13 @@ from services.common.cli import EXIT_CONFIG, add_logging_arguments
 from services.common.log import configure_logging, get_logger
 from services.common.procs import ProcessGroup
 from services.common.zenoh_settings import ZenohSettings
-from services.eval.report import format_table, plot_route, plot_scores, split_trace, write_results
+from services.eval.report import (
+    format_table,
+    plot_route,
+    plot_scores,
+    split_trace,
+    write_results,
+)
 from services.eval.runner import RouteOutcome, drive_route
 from services.sim.routes_file import RouteFileError, check_routes, load_routes
 from services.sim.scoring import route_timeout_s
@@ -46,18 +52,49 @@ def _free_port() -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lead eval", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--routes", type=Path, required=True, help="route file (routes/*.yaml)")
+    p = argparse.ArgumentParser(
+        prog="lead eval",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--routes", type=Path, required=True, help="route file (routes/*.yaml)"
+    )
     p.add_argument("--agent", choices=AGENTS, default="expert", help="who drives")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/eval-<time>)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output folder (default runs/eval-<time>)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of traffic and scenarios")
-    p.add_argument("--parallel", type=int, default=1, help="simulations run side by side")
-    p.add_argument("--only", nargs="*", default=None, metavar="ROUTE_ID", help="drive only these routes")
-    p.add_argument("--join", action="store_true", help="use a running stack instead of starting one")
-    p.add_argument("--connect", default=None, metavar="ENDPOINT", help="router to use (with --join)")
+    p.add_argument(
+        "--parallel", type=int, default=1, help="simulations run side by side"
+    )
+    p.add_argument(
+        "--only",
+        nargs="*",
+        default=None,
+        metavar="ROUTE_ID",
+        help="drive only these routes",
+    )
+    p.add_argument(
+        "--join",
+        action="store_true",
+        help="use a running stack instead of starting one",
+    )
+    p.add_argument(
+        "--connect",
+        default=None,
+        metavar="ENDPOINT",
+        help="router to use (with --join)",
+    )
     p.add_argument("--run", default="default", help="run id of the joined stack")
-    p.add_argument("--time-mode", choices=[m.value for m in TimeMode], default=TimeMode.LOCKSTEP.value)
+    p.add_argument(
+        "--time-mode",
+        choices=[m.value for m in TimeMode],
+        default=TimeMode.LOCKSTEP.value,
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     add_logging_arguments(p)
     return p
@@ -73,7 +110,11 @@ def _start_stack(group: ProcessGroup, endpoint: str, run: str, agent: str) -> No
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    configure_logging("eval", json=args.log_json, level=args.log_level if args.log_level != "info" else "warning")
+    configure_logging(
+        "eval",
+        json=args.log_json,
+        level=args.log_level if args.log_level != "info" else "warning",
+    )
     try:
         routes = load_routes(args.routes)
         check_routes(routes, args.routes)
@@ -81,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lead eval: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     todo: list[tuple[int, RouteSpec]] = [
-        (i, r) for i, r in enumerate(routes.routes) if args.only is None or r.id in args.only
+        (i, r)
+        for i, r in enumerate(routes.routes)
+        if args.only is None or r.id in args.only
     ]
     if not todo:
         print("lead eval: no route selected", file=sys.stderr)
@@ -107,7 +150,9 @@ def main(argv: list[str] | None = None) -> int:
             for run in runs:
                 _start_stack(group, endpoint, run, args.agent)
         for run in runs:
-            buses.append(ZenohBus(ZenohSettings(mode="peer", connect=[endpoint]), run=run))
+            buses.append(
+                ZenohBus(ZenohSettings(mode="peer", connect=[endpoint]), run=run)
+            )
         work: queue.Queue[tuple[int, RouteSpec]] = queue.Queue()
         for item in todo:
             work.put(item)
@@ -120,23 +165,38 @@ def main(argv: list[str] | None = None) -> int:
                     index, route = work.get_nowait()
                 except queue.Empty:
                     return
-                from services.sim.world.towns import load_town
                 from services.sim.world.route import plan_route
+                from services.sim.world.towns import load_town
 
-                length = plan_route(load_town(route.town, route.town_seed), route).length_m
+                length = plan_route(
+                    load_town(route.town, route.town_seed), route
+                ).length_m
                 limit = 2.0 * route_timeout_s(length) + 120.0
-                outcome = drive_route(bus, route, index, seed=args.seed, wall_limit_s=limit,  # type: ignore[arg-type]
-                                      time_mode=TimeMode(args.time_mode))
+                outcome = drive_route(
+                    bus,
+                    route,
+                    index,
+                    seed=args.seed,
+                    wall_limit_s=limit,  # type: ignore[arg-type]
+                    time_mode=TimeMode(args.time_mode),
+                )
                 with lock:
                     outcomes.append(outcome)
                     done[0] += 1
                     s = outcome.record["scores"]
-                    print(f"[{done[0]}/{len(todo)}] {route.id:<24} {outcome.record['status'][:40]:<40} "
-                          f"DS {s['score_composed']:6.2f}  RC {s['score_route']:6.2f}  "
-                          f"IP {s['score_penalty']:.2f}  sim {outcome.record['meta'].get('duration_game', 0):6.1f} s  "
-                          f"wall {outcome.wall_s:6.1f} s", flush=True)
+                    status = outcome.record["status"][:40]
+                    sim_s = outcome.record["meta"].get("duration_game", 0.0)
+                    print(
+                        f"[{done[0]}/{len(todo)}] {route.id:<24} {status:<40} "
+                        f"DS {s['score_composed']:6.2f}  RC {s['score_route']:6.2f}  "
+                        f"IP {s['score_penalty']:.2f}  sim {sim_s:6.1f} s  "
+                        f"wall {outcome.wall_s:6.1f} s",
+                        flush=True,
+                    )
 
-        threads = [threading.Thread(target=worker, args=(bus,), daemon=True) for bus in buses]
+        threads = [
+            threading.Thread(target=worker, args=(bus,), daemon=True) for bus in buses
+        ]
         for thread in threads:
             thread.start()
         for thread in threads:
@@ -158,12 +218,13 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "parallel": parallel,
         "wall_s": round(time.monotonic() - started, 1),
-        "machine": f"{platform.machine()} {os.cpu_count()} cpu, {platform.python_implementation()} {platform.python_version()}",
+        "machine": f"{platform.machine()} {os.cpu_count()} cpu, "
+        f"{platform.python_implementation()} {platform.python_version()}",
     }
     path = write_results(out, records, len(todo), meta)
     if not args.no_plots:
         for record in records:
-            slim, traces = split_trace(record)
+            _, traces = split_trace(record)
             try:
                 plot_route(record, traces, out / "plots" / f"{record['route_id']}.png")
             except Exception as exc:  # a plot must never lose the results

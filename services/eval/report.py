@@ -5,7 +5,6 @@ the table printed at the end."""
 from __future__ import annotations
 
 import json
-
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,9 @@ def split_trace(record: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]
     return slim, traces
 
 
-def write_results(out_dir: Path, records: list[dict[str, Any]], total: int, meta: dict[str, Any]) -> Path:
+def write_results(
+    out_dir: Path, records: list[dict[str, Any]], total: int, meta: dict[str, Any]
+) -> Path:
     """Write ``results.json`` and ``traces/<route>.json``; returns the results path."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "traces").mkdir(exist_ok=True)
@@ -50,24 +51,46 @@ def format_table(records: list[dict[str, Any]], total: int) -> str:
     """A fixed-width table of every route plus the global scores."""
     from services.sim.scoring import global_record
 
-    rows = [f"{'route':<24} {'status':<34} {'DS':>6} {'RC':>6} {'IP':>5} {'infr':>4} {'time s':>7}"]
+    def row(
+        route: str, status: str, ds: str, rc: str, ip: str, infr: str, secs: str
+    ) -> str:
+        return f"{route:<24} {status:<34} {ds:>6} {rc:>6} {ip:>5} {infr:>4} {secs:>7}"
+
+    rows = [row("route", "status", "DS", "RC", "IP", "infr", "time s")]
     for r in sorted(records, key=lambda r: r["index"]):
         s = r["scores"]
-        count = sum(len(v) for k, v in r["infractions"].items())
+        count = sum(len(v) for v in r["infractions"].values())
         rows.append(
-            f"{r['route_id']:<24} {r['status'][:34]:<34} {s['score_composed']:6.1f} {s['score_route']:6.1f} "
-            f"{s['score_penalty']:5.2f} {count:4d} {r['meta'].get('duration_game', 0.0):7.1f}"
+            row(
+                r["route_id"],
+                r["status"][:34],
+                f"{s['score_composed']:.1f}",
+                f"{s['score_route']:.1f}",
+                f"{s['score_penalty']:.2f}",
+                str(count),
+                f"{r['meta'].get('duration_game', 0.0):.1f}",
+            )
         )
     g = global_record(records, total)["scores"]
     rows.append("-" * len(rows[0]))
+    label = f"GLOBAL ({len(records)}/{total} routes)"
     rows.append(
-        f"{'GLOBAL (' + str(len(records)) + '/' + str(total) + ' routes)':<59} {g['score_composed']:6.2f} "
-        f"{g['score_route']:6.2f} {g['score_penalty']:5.2f}"
+        row(
+            label,
+            "",
+            f"{g['score_composed']:.2f}",
+            f"{g['score_route']:.2f}",
+            f"{g['score_penalty']:.2f}",
+            "",
+            "",
+        )
     )
     return "\n".join(rows)
 
 
-def plot_route(record: dict[str, Any], traces: dict[str, Any], out: Path) -> Path | None:
+def plot_route(
+    record: dict[str, Any], traces: dict[str, Any], out: Path
+) -> Path | None:
     """The town with the route and the driven path coloured by arbiter mode."""
     from services.sim.world.graphics import render_town
     from services.sim.world.towns import load_town
@@ -77,8 +100,10 @@ def plot_route(record: dict[str, Any], traces: dict[str, Any], out: Path) -> Pat
     if not town_name or not trace:
         return None
     try:
-        town = load_town(town_name) if not town_name.startswith("procedural-") else load_town(
-            "procedural", int(town_name.split("-", 1)[1])
+        town = (
+            load_town(town_name)
+            if not town_name.startswith("procedural-")
+            else load_town("procedural", int(town_name.split("-", 1)[1]))
         )
     except ValueError:
         return None
@@ -88,10 +113,21 @@ def plot_route(record: dict[str, Any], traces: dict[str, Any], out: Path) -> Pat
     pts = np.vstack([p for p in (route, driven) if len(p)])
     lo, hi = pts.min(axis=0) - 60.0, pts.max(axis=0) + 60.0
     s = record["scores"]
-    title = f"{record['route_id']}  {record['status']}  DS {s['score_composed']:.1f}  RC {s['score_route']:.1f}"
-    return render_town(town, out, route=route if len(route) >= 2 else None, driven=driven, driven_modes=modes,
-                       bounds=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])), title=title, px_per_m=2.0,
-                       max_px=1600)
+    title = (
+        f"{record['route_id']}  {record['status']}  "
+        f"DS {s['score_composed']:.1f}  RC {s['score_route']:.1f}"
+    )
+    return render_town(
+        town,
+        out,
+        route=route if len(route) >= 2 else None,
+        driven=driven,
+        driven_modes=modes,
+        bounds=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
+        title=title,
+        px_per_m=2.0,
+        max_px=1600,
+    )
 
 
 def plot_scores(records: list[dict[str, Any]], out: Path) -> Path:
@@ -102,16 +138,23 @@ def plot_scores(records: list[dict[str, Any]], out: Path) -> Path:
     img = Image.new("RGB", (left + width + 80, 40 + n * row_h), (255, 255, 255))
     d = ImageDraw.Draw(img)
     font = ImageFont.load_default()
-    d.text((10, 10), "driving score (blue) and route completion (grey) per route", fill=(0, 0, 0), font=font)
+    d.text(
+        (10, 10),
+        "driving score (blue) and route completion (grey) per route",
+        fill=(0, 0, 0),
+        font=font,
+    )
     for i, r in enumerate(records):
         y = 34 + i * row_h
         ds, rc = r["scores"]["score_composed"], r["scores"]["score_route"]
         d.text((10, y + 4), r["route_id"][:28], fill=(0, 0, 0), font=font)
-        d.rectangle((left, y + 2, left + width * rc / 100, y + row_h - 4), fill=(200, 200, 200))
-        d.rectangle((left, y + 6, left + width * ds / 100, y + row_h - 8), fill=(40, 110, 230))
+        d.rectangle(
+            (left, y + 2, left + width * rc / 100, y + row_h - 4), fill=(200, 200, 200)
+        )
+        d.rectangle(
+            (left, y + 6, left + width * ds / 100, y + row_h - 8), fill=(40, 110, 230)
+        )
         d.text((left + width + 8, y + 4), f"{ds:5.1f}", fill=(0, 0, 0), font=font)
     out.parent.mkdir(parents=True, exist_ok=True)
     img.save(out)
     return out
-
-

@@ -17,6 +17,7 @@ from schemas.topics import ADMIN
 from services.common.bus import Bus
 from services.common.errors import QueryError
 from services.common.log import get_logger
+from services.sim.scoring import InfractionKind
 
 __all__ = ["RouteOutcome", "drive_route"]
 
@@ -40,13 +41,11 @@ def _admin(bus: Bus, op: AdminOp, **kwargs: object) -> AdminReply:
 
 
 def _failed_record(route: RouteSpec, index: int, status: str) -> dict:
-    keys = ("collisions_layout", "collisions_pedestrian", "collisions_vehicle", "red_light",
-            "stop_infraction", "outside_route_lanes", "route_dev", "route_timeout", "vehicle_blocked")
     return {
         "index": index,
         "route_id": route.id,
         "status": status,
-        "infractions": {k: [] for k in keys},
+        "infractions": {kind.value: [] for kind in InfractionKind},
         "scores": {"score_route": 0.0, "score_penalty": 1.0, "score_composed": 0.0},
         "meta": {"route_length": 0.0, "duration_game": 0.0, "duration_system": 0.0},
         "lead": {},
@@ -68,12 +67,18 @@ def drive_route(
     try:
         if not bus.wait_for_server(ADMIN, 30.0):
             raise QueryError("no world service answers sim/admin")
-        reply = _admin(bus, AdminOp.LOAD_ROUTE, route=route, seed=seed, time_mode=time_mode)
+        reply = _admin(
+            bus, AdminOp.LOAD_ROUTE, route=route, seed=seed, time_mode=time_mode
+        )
         if not reply.ok:
-            return RouteOutcome(route, _failed_record(route, index, f"Failed - {reply.message}"), 0.0)
+            return RouteOutcome(
+                route, _failed_record(route, index, f"Failed - {reply.message}"), 0.0
+            )
         reply = _admin(bus, AdminOp.START)
         if not reply.ok:
-            return RouteOutcome(route, _failed_record(route, index, f"Failed - {reply.message}"), 0.0)
+            return RouteOutcome(
+                route, _failed_record(route, index, f"Failed - {reply.message}"), 0.0
+            )
         deadline = started + wall_limit_s
         while True:
             status = _admin(bus, AdminOp.STATUS).status
@@ -82,13 +87,19 @@ def drive_route(
             if status.state is SimState.ENDED:
                 break
             if time.monotonic() > deadline:
-                _log.warning("route exceeded its wall-clock limit", route=route.id, limit_s=wall_limit_s)
+                _log.warning(
+                    "route exceeded its wall-clock limit",
+                    route=route.id,
+                    limit_s=wall_limit_s,
+                )
                 _admin(bus, AdminOp.STOP)
                 break
             time.sleep(POLL_S)
         result = _admin(bus, AdminOp.RESULTS)
-        record = result.record if result.ok and result.record else _failed_record(
-            route, index, "Failed - Simulation crashed"
+        record = (
+            result.record
+            if result.ok and result.record
+            else _failed_record(route, index, "Failed - Simulation crashed")
         )
     except QueryError as exc:
         _log.error("route failed on the bus", route=route.id, error=str(exc))

@@ -34,7 +34,13 @@ from services.sim.world.road import (
     StopSign,
     Town,
 )
-from services.sim.world.world import Control, SensorReading, TruthState, World, WorldEvent
+from services.sim.world.world import (
+    Control,
+    SensorReading,
+    TruthState,
+    World,
+    WorldEvent,
+)
 
 __all__ = [
     "control_of",
@@ -84,9 +90,16 @@ def map_data(town: Town) -> MapData:
             control=j.control,
             polygon_m=_f32(j.polygon),
             connector_ids=list(j.connectors),
-            conflict_lanes=np.array([[c.lane_a, c.lane_b] for c in j.conflicts], np.int32).reshape(-1, 2),
+            conflict_lanes=np.array(
+                [[c.lane_a, c.lane_b] for c in j.conflicts], np.int32
+            ).reshape(-1, 2),
             conflict_s_m=_f32(
-                np.array([[c.a_start_m, c.a_end_m, c.b_start_m, c.b_end_m] for c in j.conflicts]).reshape(-1, 4)
+                np.array(
+                    [
+                        [c.a_start_m, c.a_end_m, c.b_start_m, c.b_end_m]
+                        for c in j.conflicts
+                    ]
+                ).reshape(-1, 4)
             ),
             major_road_ids=list(j.major_roads),
         )
@@ -118,7 +131,13 @@ def map_data(town: Town) -> MapData:
         for s in town.stop_signs
     ]
     crosswalks = [
-        CrosswalkData(id=c.id, road_id=c.road_id, polygon_m=_f32(c.polygon), ends_m=_f32(c.ends), lane_ids=list(c.lane_ids))
+        CrosswalkData(
+            id=c.id,
+            road_id=c.road_id,
+            polygon_m=_f32(c.polygon),
+            ends_m=_f32(c.ends),
+            lane_ids=list(c.lane_ids),
+        )
         for c in town.crosswalks
     ]
     return MapData(
@@ -130,8 +149,12 @@ def map_data(town: Town) -> MapData:
         signal_groups=groups,
         stop_signs=stops,
         crosswalks=crosswalks,
-        sidewalks=[PolygonData(kind="sidewalk", polygon_m=_f32(p)) for p in town.sidewalks],
-        buildings=[PolygonData(kind="building", polygon_m=_f32(p)) for p in town.buildings],
+        sidewalks=[
+            PolygonData(kind="sidewalk", polygon_m=_f32(p)) for p in town.sidewalks
+        ],
+        buildings=[
+            PolygonData(kind="building", polygon_m=_f32(p)) for p in town.buildings
+        ],
         nodes={k: [float(v[0]), float(v[1])] for k, v in town.nodes.items()},
     )
 
@@ -170,21 +193,50 @@ def town_from_map(data: MapData) -> Town:
             for (a, b), s in zip(j.conflict_lanes, j.conflict_s_m, strict=True)
         ]
         junctions.append(
-            Junction(j.id, j.node, j.control, np.asarray(j.polygon_m, float).mean(axis=0),
-                     np.asarray(j.polygon_m, float), list(j.connector_ids), conflicts, tuple(j.major_road_ids))
+            Junction(
+                j.id,
+                j.node,
+                j.control,
+                np.asarray(j.polygon_m, float).mean(axis=0),
+                np.asarray(j.polygon_m, float),
+                list(j.connector_ids),
+                conflicts,
+                tuple(j.major_road_ids),
+            )
         )
     groups = [
-        SignalGroup(g.id, g.junction_id, list(g.lane_ids), np.asarray(g.stop_lines_m, float),
-                    np.asarray(g.lamps_m, float), g.cycle_s, g.green_start_s, g.green_s, g.yellow_s)
+        SignalGroup(
+            g.id,
+            g.junction_id,
+            list(g.lane_ids),
+            np.asarray(g.stop_lines_m, float),
+            np.asarray(g.lamps_m, float),
+            g.cycle_s,
+            g.green_start_s,
+            g.green_s,
+            g.yellow_s,
+        )
         for g in data.signal_groups
     ]
     stops = [
-        StopSign(s.id, s.lane_id, s.junction_id, np.asarray(s.stop_line_m, float), np.asarray(s.sign_m, float),
-                 np.asarray(s.trigger_m, float))
+        StopSign(
+            s.id,
+            s.lane_id,
+            s.junction_id,
+            np.asarray(s.stop_line_m, float),
+            np.asarray(s.sign_m, float),
+            np.asarray(s.trigger_m, float),
+        )
         for s in data.stop_signs
     ]
     crosswalks = [
-        Crosswalk(c.id, c.road_id, np.asarray(c.polygon_m, float), np.asarray(c.ends_m, float), list(c.lane_ids))
+        Crosswalk(
+            c.id,
+            c.road_id,
+            np.asarray(c.polygon_m, float),
+            np.asarray(c.ends_m, float),
+            list(c.lane_ids),
+        )
         for c in data.crosswalks
     ]
     return Town(
@@ -239,8 +291,14 @@ def world_truth(world: World, truth: TruthState) -> WorldTruth:
         sim_time_s=world.t,
         route_id=world.spec.id,
         ego=EgoTruth(
-            x_m=e.x, y_m=e.y, yaw_rad=e.yaw, speed_mps=e.v, steer=e.applied.steer,
-            length_m=e.length, width_m=e.width, lane_id=truth.ego_lane,
+            x_m=e.x,
+            y_m=e.y,
+            yaw_rad=e.yaw,
+            speed_mps=e.v,
+            steer=e.applied.steer,
+            length_m=e.length,
+            width_m=e.width,
+            lane_id=truth.ego_lane,
         ),
         actor_ids=truth.ids,
         actor_kinds=truth.kinds,

@@ -41,22 +41,34 @@ class SimConfig(ServiceConfig):
 
     dt_s: float = Field(default=0.05, gt=0.0, le=0.2, description="tick length [s]")
     control_timeout_s: float = Field(
-        default=2.0, gt=0.0, description="lockstep: wall time to wait for ControlCommand(k)"
+        default=2.0,
+        gt=0.0,
+        description="lockstep: wall time to wait for ControlCommand(k)",
     )
     max_late_in_a_row: int = Field(
-        default=50, ge=1, description="lockstep: end the route after this many missed ticks"
+        default=50,
+        ge=1,
+        description="lockstep: end the route after this many missed ticks",
     )
     watchdog_s: float = Field(
-        default=0.25, gt=0.0, description="realtime: brake when no command is this fresh"
+        default=0.25,
+        gt=0.0,
+        description="realtime: brake when no command is this fresh",
     )
     agent_wait_s: float = Field(
-        default=30.0, ge=0.0, description="at start, wait this long for a sensors/truth subscriber"
+        default=30.0,
+        ge=0.0,
+        description="at start, wait this long for a sensors/truth subscriber",
     )
-    trace_every_ticks: int = Field(default=10, ge=1, description="trace sampling in results")
+    trace_every_ticks: int = Field(
+        default=10, ge=1, description="trace sampling in results"
+    )
     parked_fraction: float = Field(default=0.35, ge=0.0, le=1.0)
     sensors: SensorSettings = Field(default_factory=SensorSettings)
 
     def world(self) -> WorldConfig:
-        return WorldConfig(dt_s=self.dt_s, sensors=self.sensors.spec(), parked_fraction=self.parked_fraction)
-
-
+        return WorldConfig(
+            dt_s=self.dt_s,
+            sensors=self.sensors.spec(),
+            parked_fraction=self.parked_fraction,
+        )

@@ -29,7 +29,7 @@ import numpy as np
 
 from schemas.sim import ActorKind, SignalState, TurnKind, WorldTruth
 from services.sim.world.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
-from services.sim.world.geometry import cumulative_length, wrap_angle
+from services.sim.world.geometry import cumulative_length
 from services.sim.world.kinematics import (
     EGO_WHEELBASE_M,
     EgoParams,
@@ -156,9 +156,16 @@ class Expert:
         if self.pass_plan is not None and self.pass_plan.obstacle_ids:
             ignore = np.isin(feet.owner, list(self.pass_plan.obstacle_ids))[None, :]
         hits = path_hits(
-            np.array([[ego.x_m, ego.y_m]]), np.array([ego.yaw_rad]), np.array([1]),
-            samples[None], sample_h[None], np.array([ego.width_m / 2 + self.cfg.corridor_margin_m]),
-            feet, q, ignore=ignore, speed=np.array([v]),
+            np.array([[ego.x_m, ego.y_m]]),
+            np.array([ego.yaw_rad]),
+            np.array([1]),
+            samples[None],
+            sample_h[None],
+            np.array([ego.width_m / 2 + self.cfg.corridor_margin_m]),
+            feet,
+            q,
+            ignore=ignore,
+            speed=np.array([v]),
         )
         gap = float(hits.q_m[0] - ego.length_m / 2)
         lead_v = max(float(hits.speed_along_mps[0]), 0.0)
@@ -169,17 +176,30 @@ class Expert:
         # pass a static blocker
         if self.pass_plan is None and blocker in static_ids and gap < 30.0 and v < 6.0:
             self._plan_pass(truth, feet, blocker, static_ids)
-        if self.pass_plan is not None and self.path_s[self.idx] > self.pass_plan.end_s + 5.0:
+        if (
+            self.pass_plan is not None
+            and self.path_s[self.idx] > self.pass_plan.end_s + 5.0
+        ):
             self.pass_plan = None
             self.offset[:] = 0.0
-        elif (self.pass_plan is not None and blocker >= 0 and blocker not in static_ids and gap < 25.0
-              and self.path_s[self.idx] < self.pass_plan.start_s + 4.0):
+        elif (
+            self.pass_plan is not None
+            and blocker >= 0
+            and blocker not in static_ids
+            and gap < 25.0
+            and self.path_s[self.idx] < self.pass_plan.start_s + 4.0
+        ):
             # something came into the lane we meant to borrow: stay in our lane
             self.pass_plan = None
             self.offset[:] = 0.0
         # speed target from limits and curves ahead
-        lanes_k = self.path_lane[np.clip(np.searchsorted(self.path_s, sample_s), 0, len(self.path_s) - 1)]
-        caps = np.minimum(self.table.speed_cap[lanes_k] * self.cfg.speed_factor, self.cfg.max_speed_mps)
+        lanes_k = self.path_lane[
+            np.clip(np.searchsorted(self.path_s, sample_s), 0, len(self.path_s) - 1)
+        ]
+        caps = np.minimum(
+            self.table.speed_cap[lanes_k] * self.cfg.speed_factor,
+            self.cfg.max_speed_mps,
+        )
         if self.pass_plan is not None:
             caps = np.minimum(caps, self.cfg.pass_speed_mps)
         reach = np.sqrt(caps**2 + 2.0 * 2.0 * np.maximum(q - 3.0, 0.0))
@@ -193,16 +213,32 @@ class Expert:
         if stop_gap < gap:
             gap, lead_v, jam, reason = stop_gap, 0.0, 0.5, why
         acc = float(
-            idm_accel(np.array([v]), np.array([v0]), np.array([gap]), np.array([v - lead_v]),
-                      self.cfg.comfort_accel_mps2, self.cfg.comfort_decel_mps2, self.cfg.headway_s, jam)[0]
+            idm_accel(
+                np.array([v]),
+                np.array([v0]),
+                np.array([gap]),
+                np.array([v - lead_v]),
+                self.cfg.comfort_accel_mps2,
+                self.cfg.comfort_decel_mps2,
+                self.cfg.headway_s,
+                jam,
+            )[0]
         )
         if gap < 0.5 and v < 0.5:
             acc = min(acc, -2.0)
         # lateral: pure pursuit on the (offset) path
         ld = float(np.clip(3.0 + 0.45 * v, 4.0, 11.0))
         target, _, _ = self._path_points(np.array([ld]))
-        delta = float(pure_pursuit_steer(np.array([ego.x_m]), np.array([ego.y_m]), np.array([ego.yaw_rad]),
-                                         target, EGO_WHEELBASE_M, EgoParams.max_steer_rad)[0])
+        delta = float(
+            pure_pursuit_steer(
+                np.array([ego.x_m]),
+                np.array([ego.y_m]),
+                np.array([ego.yaw_rad]),
+                target,
+                EGO_WHEELBASE_M,
+                EgoParams.max_steer_rad,
+            )[0]
+        )
         steer = float(np.clip(delta / EgoParams.max_steer_rad, -1.0, 1.0))
         self.debug = ExpertDebug(v0, acc, reason, blocker, self.pass_plan is not None)
         return self._actuate(acc, v, steer)
@@ -213,7 +249,9 @@ class Expert:
         if acc >= 0.0:
             need = acc + p.drag_per_mps * v
             power = p.max_accel_mps2 * max(1e-3, 1.0 - v / p.top_speed_mps)
-            return Control(steer=steer, throttle=float(np.clip(need / power, 0.0, 1.0)), brake=0.0)
+            return Control(
+                steer=steer, throttle=float(np.clip(need / power, 0.0, 1.0)), brake=0.0
+            )
         brake = float(np.clip((-acc - p.drag_per_mps * v) / p.max_brake_mps2, 0.0, 1.0))
         if v < 0.3:
             brake = max(brake, 0.6)
@@ -223,7 +261,9 @@ class Expert:
     def _footprints(self, truth: WorldTruth) -> Footprints:
         st = np.asarray(truth.actor_states, dtype=np.float64)
         ids = np.asarray(truth.actor_ids, dtype=np.int64)
-        now = footprints(ids, st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4], st[:, 5])
+        now = footprints(
+            ids, st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4], st[:, 5]
+        )
         lanes = np.asarray(truth.actor_lanes, dtype=np.int64)
         moving = (st[:, 3] > 0.5) if len(st) else np.zeros(0, bool)
         on_lane = moving & (lanes >= 0)
@@ -240,13 +280,35 @@ class Expert:
                 lane = np.where(over, nxt[on_lane], lane)
                 s = np.where(over, s - length, s)
                 p, h = self.table.pose(np.maximum(lane, 0), s)
-                f = footprints(ids[on_lane], p[:, 0], p[:, 1], h, st[on_lane, 3], st[on_lane, 4], st[on_lane, 5])
+                f = footprints(
+                    ids[on_lane],
+                    p[:, 0],
+                    p[:, 1],
+                    h,
+                    st[on_lane, 3],
+                    st[on_lane, 4],
+                    st[on_lane, 5],
+                )
                 f.time_s = np.full(len(f.radii), horizon)
                 parts.append(f)
             if off_lane.any():
-                x = st[off_lane, 0] + np.cos(st[off_lane, 2]) * st[off_lane, 3] * horizon
-                y = st[off_lane, 1] + np.sin(st[off_lane, 2]) * st[off_lane, 3] * horizon
-                f = footprints(ids[off_lane], x, y, st[off_lane, 2], st[off_lane, 3], st[off_lane, 4], st[off_lane, 5])
+                x = (
+                    st[off_lane, 0]
+                    + np.cos(st[off_lane, 2]) * st[off_lane, 3] * horizon
+                )
+                y = (
+                    st[off_lane, 1]
+                    + np.sin(st[off_lane, 2]) * st[off_lane, 3] * horizon
+                )
+                f = footprints(
+                    ids[off_lane],
+                    x,
+                    y,
+                    st[off_lane, 2],
+                    st[off_lane, 3],
+                    st[off_lane, 4],
+                    st[off_lane, 5],
+                )
                 f.time_s = np.full(len(f.radii), horizon)
                 parts.append(f)
         return Footprints.join(*parts)
@@ -257,7 +319,9 @@ class Expert:
         if len(peds) == 0:
             return False
         near = samples[:12]
-        d = np.hypot(near[:, None, 0] - peds[None, :, 0], near[:, None, 1] - peds[None, :, 1])
+        d = np.hypot(
+            near[:, None, 0] - peds[None, :, 0], near[:, None, 1] - peds[None, :, 1]
+        )
         return bool((d < 3.5).any())
 
     # -- junctions ---------------------------------------------------------------
@@ -305,8 +369,12 @@ class Expert:
                 # clears on a fresh yellow (oncoming traffic stops then)
                 g = town.signal_groups[group]
                 scheduled = int(g.state_at(t)) == state
-                left_yellow = (self.town.lanes[conn].turn is TurnKind.LEFT and front < 2.0
-                               and scheduled and g.time_to_change_s(t) > 2.5)
+                left_yellow = (
+                    self.town.lanes[conn].turn is TurnKind.LEFT
+                    and front < 2.0
+                    and scheduled
+                    and g.time_to_change_s(t) > 2.5
+                )
                 too_late = v >= 3.0 and front <= v * v / (2 * 6.0) + 0.5
                 if not (too_late or left_yellow):
                     return max(front, 0.0), "yellow light"
@@ -325,7 +393,9 @@ class Expert:
             return max(front, 0.0), "yield"
         return math.inf, ""
 
-    def _may_enter(self, truth: WorldTruth, approach: int, conn_id: int, front: float) -> bool:
+    def _may_enter(
+        self, truth: WorldTruth, approach: int, conn_id: int, front: float
+    ) -> bool:
         town = self.town
         conn = town.lanes[conn_id]
         junction = town.junctions[conn.junction_id]
@@ -338,7 +408,9 @@ class Expert:
         half = truth.ego.length_m / 2
         v_conn = min(conn.curve_speed_mps, conn.speed_limit_mps) * 0.9
         a = town.lanes[approach]
-        to_conn = front + (a.length - (a.stop_s_m if a.stop_s_m is not None else a.length))
+        to_conn = front + (
+            a.length - (a.stop_s_m if a.stop_s_m is not None else a.length)
+        )
         exit_lane = conn.successors[0]
         on_exit = np.flatnonzero(lanes == exit_lane)
         for k in on_exit:
@@ -359,22 +431,31 @@ class Expert:
                     continue
                 if s_all[k] + length / 2 > b0 - 1.0:
                     return False
-                v_other = min(town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps)
-                eta = time_to_cover(b0 - s_all[k] - length / 2, float(st[k, 3]), v_other)
+                v_other = min(
+                    town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps
+                )
+                eta = time_to_cover(
+                    b0 - s_all[k] - length / 2, float(st[k, 3]), v_other
+                )
                 if eta < t_out + 1.5:
                     return False
             preds = town.lanes[other].predecessors
             for k in np.flatnonzero(np.isin(lanes, preds) & (nxt == other)):
                 pred = town.lanes[int(lanes[k])]
                 remaining = pred.length - s_all[k] - st[k, 4] / 2
-                v_other = min(town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps)
+                v_other = min(
+                    town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps
+                )
                 t_other_in = time_to_cover(remaining + b0, float(st[k, 3]), v_other)
-                t_other_out = time_to_cover(remaining + b1 + st[k, 4], float(st[k, 3]), v_other)
+                t_other_out = time_to_cover(
+                    remaining + b1 + st[k, 4], float(st[k, 3]), v_other
+                )
                 granted = bool(flags[k] & FLAG_GRANTED)
                 group = town.signal_of_lane.get(int(lanes[k]))
                 state = int(truth.signal_states[group]) if group is not None else -1
                 stopping = state == int(SignalState.RED) or (
-                    state == int(SignalState.YELLOW) and remaining > st[k, 3] ** 2 / (2 * 4.0) + 1.0
+                    state == int(SignalState.YELLOW)
+                    and remaining > st[k, 3] ** 2 / (2 * 4.0) + 1.0
                 )
                 fast = st[k, 3] > 3.0 and not stopping and t_other_in < 4.0
                 if not (granted or fast):
@@ -384,20 +465,29 @@ class Expert:
         return True
 
     # -- passing a blocker -------------------------------------------------------
-    def _plan_pass(self, truth: WorldTruth, feet: Footprints, blocker: int, static_ids: set[int]) -> None:
+    def _plan_pass(
+        self, truth: WorldTruth, feet: Footprints, blocker: int, static_ids: set[int]
+    ) -> None:
         """Plan a lateral detour around a static cluster if a lane is free for it."""
         lane_id = int(self.path_lane[self.idx])
         lane = self.town.lanes[lane_id]
         if lane.is_connector:
             return
-        current = feet.time_s == 0 if feet.time_s is not None else np.ones(len(feet.radii), bool)
+        current = (
+            feet.time_s == 0
+            if feet.time_s is not None
+            else np.ones(len(feet.radii), bool)
+        )
         statics = current & np.isin(feet.owner, list(static_ids))
         centres = feet.centres[statics]
         owners = feet.owner[statics]
         if len(centres) == 0:
             return
         # path s of each static circle near the path
-        d = np.hypot(self.path[None, :, 0] - centres[:, None, 0], self.path[None, :, 1] - centres[:, None, 1])
+        d = np.hypot(
+            self.path[None, :, 0] - centres[:, None, 0],
+            self.path[None, :, 1] - centres[:, None, 1],
+        )
         nearest = np.argmin(d, axis=1)
         close = d[np.arange(len(centres)), nearest] < lane.width_m / 2 + 1.2
         s_obs = self.path_s[nearest]
@@ -418,7 +508,10 @@ class Expert:
                     changed = True
         start = max(here + 2.0, lo - 14.0)
         end = hi + 12.0
-        options = [(1.0, lane.left_id, lane.left_same_direction), (-1.0, lane.right_id, lane.right_same_direction)]
+        options = [
+            (1.0, lane.left_id, lane.left_same_direction),
+            (-1.0, lane.right_id, lane.right_same_direction),
+        ]
         # a free lane of our own direction first; the oncoming lane last
         options.sort(key=lambda o: not o[2])
         for side, target, same in options:
@@ -438,7 +531,14 @@ class Expert:
             self.pass_plan = _Pass(start, end, offset, cluster)
             return
 
-    def _pass_clear(self, truth: WorldTruth, target_lane: int, same_direction: bool, start: float, end: float) -> bool:
+    def _pass_clear(
+        self,
+        truth: WorldTruth,
+        target_lane: int,
+        same_direction: bool,
+        start: float,
+        end: float,
+    ) -> bool:
         """Whether the lane to borrow stays free for the whole pass.
 
         Oncoming cars are timed at the speed they will reach (the limit), not
@@ -461,7 +561,10 @@ class Expert:
         s_ego_on_target, _ = target.centre.project(ego.x_m, ego.y_m)
         for k in np.flatnonzero(lanes == target_lane):
             if flags[k] & FLAG_STATIC:
-                if math.hypot(st[k, 0] - ego.x_m, st[k, 1] - ego.y_m) < (end - here) + 5.0:
+                if (
+                    math.hypot(st[k, 0] - ego.x_m, st[k, 1] - ego.y_m)
+                    < (end - here) + 5.0
+                ):
                     return False
                 continue
             if same_direction:
@@ -476,13 +579,15 @@ class Expert:
         if not same_direction:
             # cars in (or about to enter) the junction that feeds the oncoming lane
             for pred in target.predecessors:
-                feeders = [pred] + list(self.town.lanes[pred].predecessors)
+                feeders = [pred, *list(self.town.lanes[pred].predecessors)]
                 for lane_id in feeders:
                     lane = self.town.lanes[lane_id]
                     for k in np.flatnonzero(lanes == lane_id):
                         if lane_id != pred and nxt[k] != pred:
                             continue
-                        dist = (lane.length - s_all[k]) + (self.town.lanes[pred].length if lane_id != pred else 0.0)
+                        dist = (lane.length - s_all[k]) + (
+                            self.town.lanes[pred].length if lane_id != pred else 0.0
+                        )
                         dist += s_end_on_target
                         if dist / max(st[k, 3], 0.8 * limit, 0.1) < need:
                             return False

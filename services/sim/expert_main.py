@@ -13,7 +13,12 @@ import argparse
 from schemas.sim import ControlCommand, MapRequest
 from schemas.topics import CONTROL, MAP, TRUTH
 from services.common.bus import Bus
-from services.common.cli import Shutdown, add_bus_arguments, run_main, zenoh_settings_from_args
+from services.common.cli import (
+    Shutdown,
+    add_bus_arguments,
+    run_main,
+    zenoh_settings_from_args,
+)
 from services.common.errors import QueryError
 from services.common.log import get_logger
 from services.sim.adapters import town_from_map
@@ -67,8 +72,14 @@ class ExpertAgent:
         self.last_tick = truth.tick
         c = self.expert.act(truth)
         self.control.put(
-            ControlCommand(tick=truth.tick, sim_time_s=truth.sim_time_s, steer=c.steer,
-                           throttle=c.throttle, brake=c.brake, source="expert")
+            ControlCommand(
+                tick=truth.tick,
+                sim_time_s=truth.sim_time_s,
+                steer=c.steer,
+                throttle=c.throttle,
+                brake=c.brake,
+                source="expert",
+            )
         )
         return True
 

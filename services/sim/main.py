@@ -77,7 +77,10 @@ def _render(args: argparse.Namespace) -> int:
             print(f"lead sim render: {path}: {exc}", file=sys.stderr)
             return EXIT_CONFIG
         route = planned.dense
-        triggers = [(planned.position_at(s.trigger_m), s.id or s.type.value) for s in spec.scenarios]
+        triggers = [
+            (planned.position_at(s.trigger_m), s.id or s.type.value)
+            for s in spec.scenarios
+        ]
     elif town_name is None:
         print("lead sim render: give --town or --route", file=sys.stderr)
         return EXIT_CONFIG
@@ -86,26 +89,42 @@ def _render(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"lead sim render: {exc}", file=sys.stderr)
         return EXIT_CONFIG
-    out = render_town(town, args.out, route=route, triggers=triggers, t_s=args.t_s,
-                      title=f"{town.name}" + (f"  route {args.route}" if args.route else ""))
+    out = render_town(
+        town,
+        args.out,
+        route=route,
+        triggers=triggers,
+        t_s=args.t_s,
+        title=f"{town.name}" + (f"  route {args.route}" if args.route else ""),
+    )
     print(out)
     return 0
 
 
-def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+def build_parser(
+    parser: argparse.ArgumentParser | None = None,
+) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="lead sim", description=__doc__)
     add_bus_arguments(parser)
     add_settings_arguments(parser)
     return parser
 
 
-def build_render_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+def build_render_parser(
+    parser: argparse.ArgumentParser | None = None,
+) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="lead sim render")
     parser.add_argument("--town", help="town01..town07 or procedural")
-    parser.add_argument("--seed", type=int, default=None, help="seed of a procedural town")
-    parser.add_argument("--route", help="FILE:ROUTE_ID to draw with its scenario triggers")
+    parser.add_argument(
+        "--seed", type=int, default=None, help="seed of a procedural town"
+    )
+    parser.add_argument(
+        "--route", help="FILE:ROUTE_ID to draw with its scenario triggers"
+    )
     parser.add_argument("--out", type=Path, required=True, help="PNG file to write")
-    parser.add_argument("--t-s", type=float, default=0.0, help="sim time for the signal colours")
+    parser.add_argument(
+        "--t-s", type=float, default=0.0, help="sim time for the signal colours"
+    )
     return parser
 
 

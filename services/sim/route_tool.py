@@ -43,7 +43,9 @@ class _Marks:
 
 
 def _marks(town: Town, route: PlannedRoute) -> _Marks:
-    s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(route.dense, axis=0), axis=1))))
+    s = np.concatenate(
+        ([0.0], np.cumsum(np.linalg.norm(np.diff(route.dense, axis=0), axis=1)))
+    )
     lanes = route.dense_lane
     stretches, junctions = [], []
     i = 0
@@ -65,7 +67,9 @@ def _two_way(town: Town, lane_id: int) -> bool:
 
 def _multi_lane(town: Town, lane_id: int) -> bool:
     lane = town.lanes[lane_id]
-    return (lane.left_id >= 0 and lane.left_same_direction) or (lane.right_id >= 0 and lane.right_same_direction)
+    return (lane.left_id >= 0 and lane.left_same_direction) or (
+        lane.right_id >= 0 and lane.right_same_direction
+    )
 
 
 def _stretch_trigger(marks: _Marks, need_m: float, town: Town, pred) -> list[float]:
@@ -105,7 +109,10 @@ def _candidates(kind: ScenarioType, marks: _Marks, town: Town) -> list[float]:
         T.SLOW_LEAD_VEHICLE: (80.0, _any),
         T.OVERTAKE_ONCOMING: (110.0, _two_way),
         T.BROKEN_DOWN_VEHICLE: (100.0, _two_way),
-        T.CONSTRUCTION_ZONE: (85.0, lambda t, lane: _two_way(t, lane) or _multi_lane(t, lane)),
+        T.CONSTRUCTION_ZONE: (
+            85.0,
+            lambda t, lane: _two_way(t, lane) or _multi_lane(t, lane),
+        ),
         T.DOUBLE_PARKED: (90.0, _two_way),
         T.KERB_PEDESTRIAN: (40.0, _any),
     }
@@ -113,9 +120,16 @@ def _candidates(kind: ScenarioType, marks: _Marks, town: Town) -> list[float]:
         need, pred = straight[kind]
         return _stretch_trigger(marks, need, town, pred)
     signal = {JunctionControl.SIGNAL}
-    unsignalised = {JunctionControl.ALL_WAY_STOP, JunctionControl.MINOR_STOP, JunctionControl.PRIORITY}
+    unsignalised = {
+        JunctionControl.ALL_WAY_STOP,
+        JunctionControl.MINOR_STOP,
+        JunctionControl.PRIORITY,
+    }
     junction = {
-        T.CYCLIST_AFTER_TURN: (15.0, lambda t, lane, j: lane.turn in (TurnKind.LEFT, TurnKind.RIGHT)),
+        T.CYCLIST_AFTER_TURN: (
+            15.0,
+            lambda t, lane, j: lane.turn in (TurnKind.LEFT, TurnKind.RIGHT),
+        ),
         T.RED_LIGHT_RUNNER: (45.0, lambda t, lane, j: j.control in signal),
         T.UNPROTECTED_LEFT: (45.0, lambda t, lane, j: lane.turn is TurnKind.LEFT),
         T.RIGHT_TURN_CROSSING: (45.0, lambda t, lane, j: lane.turn is TurnKind.RIGHT),
@@ -143,7 +157,11 @@ def _walk(town: Town, rng: np.random.Generator, target_m: float) -> list[str]:
     length = 0.0
     while length < target_m and len(path) < 40:
         here = path[-1]
-        options = [n for n in _neighbours(town, here) if (len(path) < 2 or n != path[-2]) and (here, n) not in used]
+        options = [
+            n
+            for n in _neighbours(town, here)
+            if (len(path) < 2 or n != path[-2]) and (here, n) not in used
+        ]
         if not options:
             break
         nxt = options[int(rng.integers(0, len(options)))]
@@ -154,8 +172,12 @@ def _walk(town: Town, rng: np.random.Generator, target_m: float) -> list[str]:
 
 
 def _route(
-    town_name: str, route_id: str, wishes: list[ScenarioType], length_m: tuple[float, float],
-    traffic: TrafficSpec, seed: int,
+    town_name: str,
+    route_id: str,
+    wishes: list[ScenarioType],
+    length_m: tuple[float, float],
+    traffic: TrafficSpec,
+    seed: int,
 ) -> RouteSpec:
     town = load_town(town_name)
     rng = np.random.default_rng(seed)
@@ -165,7 +187,14 @@ def _route(
         path = _walk(town, rng, target / 0.9)
         if len(path) < 2:
             continue
-        spec = RouteSpec(id=route_id, town=town_name, path=path, start_frac=0.1, end_frac=0.8, traffic=traffic)
+        spec = RouteSpec(
+            id=route_id,
+            town=town_name,
+            path=path,
+            start_frac=0.1,
+            end_frac=0.8,
+            traffic=traffic,
+        )
         try:
             planned = plan_route(town, spec)
         except RouteError:
@@ -176,13 +205,25 @@ def _route(
         placed: list[ScenarioSpec] = []
         for kind in wishes:
             taken = [p.trigger_m for p in placed]
-            options = [d for d in _candidates(kind, marks, town)
-                       if d >= START_CLEAR_M and d < planned.length_m - 60.0
-                       and all(abs(d - t) >= MIN_SPACING_M for t in taken)]
+            options = [
+                d
+                for d in _candidates(kind, marks, town)
+                if d >= START_CLEAR_M
+                and d < planned.length_m - 60.0
+                and all(abs(d - t) >= MIN_SPACING_M for t in taken)
+            ]
             if options:
                 d = options[int(rng.integers(0, len(options)))]
-                placed.append(ScenarioSpec(id=f"{kind.value}-{len(placed)}", type=kind, trigger_m=round(d, 1)))
-        candidate = spec.model_copy(update={"scenarios": sorted(placed, key=lambda p: p.trigger_m)})
+                placed.append(
+                    ScenarioSpec(
+                        id=f"{kind.value}-{len(placed)}",
+                        type=kind,
+                        trigger_m=round(d, 1),
+                    )
+                )
+        candidate = spec.model_copy(
+            update={"scenarios": sorted(placed, key=lambda p: p.trigger_m)}
+        )
         score = len(placed)
         if best is None or score > best[0]:
             best = (score, candidate)
@@ -194,36 +235,102 @@ def _route(
 
 
 _LEADERBOARD: list[tuple[str, list[list[ScenarioType]], TrafficSpec]] = [
-    ("town01", [[T.BROKEN_DOWN_VEHICLE, T.CONTROL_LOSS], [T.OVERTAKE_ONCOMING, T.SLOW_LEAD_VEHICLE],
-                [T.UNSIGNALISED_JUNCTION, T.LEAD_VEHICLE_BRAKE], [T.CONTROL_LOSS, T.CYCLIST_AFTER_TURN]],
-     TrafficSpec(vehicles=30, pedestrians=0)),
-    ("town02", [[T.RED_LIGHT_RUNNER, T.OCCLUDED_PEDESTRIAN], [T.UNPROTECTED_LEFT, T.KERB_PEDESTRIAN],
-                [T.RIGHT_TURN_CROSSING, T.LEAD_VEHICLE_BRAKE], [T.JUNCTION_DEADLOCK, T.OCCLUDED_PEDESTRIAN]],
-     TrafficSpec(vehicles=45, pedestrians=14)),
-    ("town03", [[T.CONSTRUCTION_ZONE, T.SLOW_LEAD_VEHICLE], [T.RED_LIGHT_RUNNER, T.LEAD_VEHICLE_BRAKE],
-                [T.UNPROTECTED_LEFT, T.CONSTRUCTION_ZONE], [T.RIGHT_TURN_CROSSING, T.CYCLIST_AFTER_TURN]],
-     TrafficSpec(vehicles=50, pedestrians=14)),
-    ("town04", [[T.LEAD_VEHICLE_BRAKE, T.SLOW_LEAD_VEHICLE], [T.CONSTRUCTION_ZONE, T.UNSIGNALISED_JUNCTION],
-                [T.CYCLIST_AFTER_TURN, T.RED_LIGHT_RUNNER], [T.CONTROL_LOSS, T.JUNCTION_DEADLOCK]],
-     TrafficSpec(vehicles=50, pedestrians=8)),
-    ("town05", [[T.UNPROTECTED_LEFT, T.OCCLUDED_PEDESTRIAN], [T.RED_LIGHT_RUNNER, T.RIGHT_TURN_CROSSING],
-                [T.JUNCTION_DEADLOCK, T.KERB_PEDESTRIAN], [T.BROKEN_DOWN_VEHICLE, T.CYCLIST_AFTER_TURN]],
-     TrafficSpec(vehicles=45, pedestrians=14)),
-    ("town06", [[T.UNSIGNALISED_JUNCTION, T.OCCLUDED_PEDESTRIAN], [T.UNSIGNALISED_JUNCTION, T.DOUBLE_PARKED],
-                [T.KERB_PEDESTRIAN, T.LEAD_VEHICLE_BRAKE]],
-     TrafficSpec(vehicles=35, pedestrians=12)),
-    ("town07", [[T.DOUBLE_PARKED, T.KERB_PEDESTRIAN], [T.BROKEN_DOWN_VEHICLE, T.UNSIGNALISED_JUNCTION],
-                [T.OCCLUDED_PEDESTRIAN, T.DOUBLE_PARKED]],
-     TrafficSpec(vehicles=30, pedestrians=12)),
+    (
+        "town01",
+        [
+            [T.BROKEN_DOWN_VEHICLE, T.CONTROL_LOSS],
+            [T.OVERTAKE_ONCOMING, T.SLOW_LEAD_VEHICLE],
+            [T.UNSIGNALISED_JUNCTION, T.LEAD_VEHICLE_BRAKE],
+            [T.CONTROL_LOSS, T.CYCLIST_AFTER_TURN],
+        ],
+        TrafficSpec(vehicles=30, pedestrians=0),
+    ),
+    (
+        "town02",
+        [
+            [T.RED_LIGHT_RUNNER, T.OCCLUDED_PEDESTRIAN],
+            [T.UNPROTECTED_LEFT, T.KERB_PEDESTRIAN],
+            [T.RIGHT_TURN_CROSSING, T.LEAD_VEHICLE_BRAKE],
+            [T.JUNCTION_DEADLOCK, T.OCCLUDED_PEDESTRIAN],
+        ],
+        TrafficSpec(vehicles=45, pedestrians=14),
+    ),
+    (
+        "town03",
+        [
+            [T.CONSTRUCTION_ZONE, T.SLOW_LEAD_VEHICLE],
+            [T.RED_LIGHT_RUNNER, T.LEAD_VEHICLE_BRAKE],
+            [T.UNPROTECTED_LEFT, T.CONSTRUCTION_ZONE],
+            [T.RIGHT_TURN_CROSSING, T.CYCLIST_AFTER_TURN],
+        ],
+        TrafficSpec(vehicles=50, pedestrians=14),
+    ),
+    (
+        "town04",
+        [
+            [T.LEAD_VEHICLE_BRAKE, T.SLOW_LEAD_VEHICLE],
+            [T.CONSTRUCTION_ZONE, T.UNSIGNALISED_JUNCTION],
+            [T.CYCLIST_AFTER_TURN, T.RED_LIGHT_RUNNER],
+            [T.CONTROL_LOSS, T.JUNCTION_DEADLOCK],
+        ],
+        TrafficSpec(vehicles=50, pedestrians=8),
+    ),
+    (
+        "town05",
+        [
+            [T.UNPROTECTED_LEFT, T.OCCLUDED_PEDESTRIAN],
+            [T.RED_LIGHT_RUNNER, T.RIGHT_TURN_CROSSING],
+            [T.JUNCTION_DEADLOCK, T.KERB_PEDESTRIAN],
+            [T.BROKEN_DOWN_VEHICLE, T.CYCLIST_AFTER_TURN],
+        ],
+        TrafficSpec(vehicles=45, pedestrians=14),
+    ),
+    (
+        "town06",
+        [
+            [T.UNSIGNALISED_JUNCTION, T.OCCLUDED_PEDESTRIAN],
+            [T.UNSIGNALISED_JUNCTION, T.DOUBLE_PARKED],
+            [T.KERB_PEDESTRIAN, T.LEAD_VEHICLE_BRAKE],
+        ],
+        TrafficSpec(vehicles=35, pedestrians=12),
+    ),
+    (
+        "town07",
+        [
+            [T.DOUBLE_PARKED, T.KERB_PEDESTRIAN],
+            [T.BROKEN_DOWN_VEHICLE, T.UNSIGNALISED_JUNCTION],
+            [T.OCCLUDED_PEDESTRIAN, T.DOUBLE_PARKED],
+        ],
+        TrafficSpec(vehicles=30, pedestrians=12),
+    ),
 ]
 
 _ABLATION: list[tuple[str, list[ScenarioType], TrafficSpec, tuple[float, float]]] = [
-    ("town01", [T.CONTROL_LOSS, T.BROKEN_DOWN_VEHICLE], TrafficSpec(vehicles=30, pedestrians=0), (1800.0, 2300.0)),
-    ("town02", [T.RED_LIGHT_RUNNER, T.KERB_PEDESTRIAN, T.DOUBLE_PARKED, T.JUNCTION_DEADLOCK],
-     TrafficSpec(vehicles=45, pedestrians=14), (1800.0, 2400.0)),
-    ("town04", [T.LEAD_VEHICLE_BRAKE, T.CONSTRUCTION_ZONE, T.DOUBLE_PARKED, T.KERB_PEDESTRIAN,
-                T.JUNCTION_DEADLOCK, T.OCCLUDED_PEDESTRIAN],
-     TrafficSpec(vehicles=50, pedestrians=10), (2000.0, 2500.0)),
+    (
+        "town01",
+        [T.CONTROL_LOSS, T.BROKEN_DOWN_VEHICLE],
+        TrafficSpec(vehicles=30, pedestrians=0),
+        (1800.0, 2300.0),
+    ),
+    (
+        "town02",
+        [T.RED_LIGHT_RUNNER, T.KERB_PEDESTRIAN, T.DOUBLE_PARKED, T.JUNCTION_DEADLOCK],
+        TrafficSpec(vehicles=45, pedestrians=14),
+        (1800.0, 2400.0),
+    ),
+    (
+        "town04",
+        [
+            T.LEAD_VEHICLE_BRAKE,
+            T.CONSTRUCTION_ZONE,
+            T.DOUBLE_PARKED,
+            T.KERB_PEDESTRIAN,
+            T.JUNCTION_DEADLOCK,
+            T.OCCLUDED_PEDESTRIAN,
+        ],
+        TrafficSpec(vehicles=50, pedestrians=10),
+        (2000.0, 2500.0),
+    ),
 ]
 
 
@@ -233,7 +340,16 @@ def generate() -> dict[str, dict]:
     for t, (town, wish_lists, traffic) in enumerate(_LEADERBOARD):
         for k, wishes in enumerate(wish_lists):
             lo, hi = (400.0, 1200.0) if k % 2 == 0 else (900.0, 2500.0)
-            routes.append(_route(town, f"{town}-r{k + 1}", wishes, (lo, hi), traffic, seed=1000 * t + k))
+            routes.append(
+                _route(
+                    town,
+                    f"{town}-r{k + 1}",
+                    wishes,
+                    (lo, hi),
+                    traffic,
+                    seed=1000 * t + k,
+                )
+            )
     ablation = [
         _route(town, f"{town}-long", wishes, length, traffic, seed=5000 + i)
         for i, (town, wishes, traffic, length) in enumerate(_ABLATION)
@@ -247,15 +363,23 @@ def generate() -> dict[str, dict]:
         }
 
     return {
-        "leaderboard_v1.yaml": dump(routes, "26 routes over the seven towns (0.4-2.5 km), Leaderboard 1.0 "
-                                    "scenarios 1-10 and the edge cases; generated by services.sim.route_tool"),
-        "ablation_long.yaml": dump(ablation, "Long routes of rising difficulty for the LLM ablation "
-                                   "(more edge cases each); generated by services.sim.route_tool"),
+        "leaderboard_v1.yaml": dump(
+            routes,
+            "26 routes over the seven towns (0.4-2.5 km), Leaderboard 1.0 "
+            "scenarios 1-10 and the edge cases; generated by services.sim.route_tool",
+        ),
+        "ablation_long.yaml": dump(
+            ablation,
+            "Long routes of rising difficulty for the LLM ablation "
+            "(more edge cases each); generated by services.sim.route_tool",
+        ),
     }
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.sim.route_tool", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m services.sim.route_tool", description=__doc__
+    )
     parser.add_argument("--out", type=Path, default=Path("routes"))
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -68,7 +68,9 @@ def check_routes(routes: RouteFile, path: Path | str) -> None:
             raise RouteFileError(f"{path}: {exc}") from exc
         for scenario in route.scenarios:
             if scenario.trigger_m > planned.length_m:
+                name = scenario.id or scenario.type.value
                 raise RouteFileError(
-                    f"{path}: route {route.id}: scenarios.{scenario.id or scenario.type.value}.trigger_m: "
-                    f"{scenario.trigger_m} is beyond the route's {planned.length_m:.0f} m"
+                    f"{path}: route {route.id}: scenarios.{name}.trigger_m: "
+                    f"{scenario.trigger_m} is past the route end "
+                    f"({planned.length_m:.0f} m)"
                 )

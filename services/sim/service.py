@@ -79,10 +79,14 @@ class SimService:
                 sim_time_s=w.t if w else 0.0,
                 route_progress_pct=float(w.scorer.completion_pct) if w else 0.0,
                 time_mode=self.time_mode,
-                end_status=(self.record or {}).get("status", "") if self.state is SimState.ENDED else "",
+                end_status=(self.record or {}).get("status", "")
+                if self.state is SimState.ENDED
+                else "",
             )
 
-    def _reply(self, ok: bool, message: str = "", record: dict[str, Any] | None = None) -> AdminReply:
+    def _reply(
+        self, ok: bool, message: str = "", record: dict[str, Any] | None = None
+    ) -> AdminReply:
         return AdminReply(ok=ok, message=message, status=self.status(), record=record)
 
     def handle_admin(self, request: AdminRequest) -> AdminReply:
@@ -133,8 +137,14 @@ class SimService:
             self._trace: list[list[float | str]] = []
             self._started = time.monotonic()
             self._malformed_at_start = self.control_sub.malformed
-        _log.info("route loaded", route=route.id, town=route.town, length_m=round(world.route.length_m, 1),
-                  seed=seed, mode=time_mode.value)
+        _log.info(
+            "route loaded",
+            route=route.id,
+            town=route.town,
+            length_m=round(world.route.length_m, 1),
+            seed=seed,
+            mode=time_mode.value,
+        )
         return self._reply(True, f"loaded {route.id}")
 
     def start(self) -> AdminReply:
@@ -143,7 +153,9 @@ class SimService:
                 return self._reply(False, f"cannot start while {self.state.value}")
             self.state = SimState.RUNNING
             self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="sim-loop", daemon=True)
+            self._thread = threading.Thread(
+                target=self._run, name="sim-loop", daemon=True
+            )
             self._thread.start()
         return self._reply(True, "started")
 
@@ -153,7 +165,11 @@ class SimService:
             self._stop.set()
             thread.join(timeout=10.0)
         with self._lock:
-            if self.state is SimState.RUNNING and self.world is not None and self.record is None:
+            if (
+                self.state is SimState.RUNNING
+                and self.world is not None
+                and self.record is None
+            ):
                 self._finish(failure)
 
     def close(self) -> None:
@@ -166,9 +182,19 @@ class SimService:
         if self.truth_pub.has_subscribers():
             self.truth_pub.put(adapters.world_truth(world, world.truth()))
 
-    def _event(self, world: World, kind: EventKind, message: str, **detail: Any) -> None:
-        self.events_pub.put(SimEvent(tick=world.tick, sim_time_s=world.t, kind=kind, route_id=world.spec.id,
-                                     message=message, detail=detail))
+    def _event(
+        self, world: World, kind: EventKind, message: str, **detail: Any
+    ) -> None:
+        self.events_pub.put(
+            SimEvent(
+                tick=world.tick,
+                sim_time_s=world.t,
+                kind=kind,
+                route_id=world.spec.id,
+                message=message,
+                detail=detail,
+            )
+        )
 
     def _wait_control(self, tick: int, timeout_s: float) -> ControlCommand | None:
         deadline = time.monotonic() + timeout_s
@@ -189,7 +215,9 @@ class SimService:
         cfg = self.config
         self._started = time.monotonic()
         waited = time.monotonic() + cfg.agent_wait_s
-        while not (self.sensors_pub.has_subscribers() or self.truth_pub.has_subscribers()):
+        while not (
+            self.sensors_pub.has_subscribers() or self.truth_pub.has_subscribers()
+        ):
             if time.monotonic() > waited or self._stop.is_set():
                 break
             time.sleep(0.05)
@@ -207,7 +235,9 @@ class SimService:
             return
         with self._lock:
             if self.record is None:
-                self._finish(None if world.ended else "Failed - Stopped by the evaluator")
+                self._finish(
+                    None if world.ended else "Failed - Stopped by the evaluator"
+                )
 
     def _lockstep(self, world: World) -> None:
         cfg = self.config
@@ -227,7 +257,10 @@ class SimService:
                 control, mode = last, "late"
             else:
                 late_run = 0
-                control, mode = adapters.control_of(command), (command.mode.value if command.mode else command.source)
+                control, mode = (
+                    adapters.control_of(command),
+                    (command.mode.value if command.mode else command.source),
+                )
                 last = control
             self._advance(world, control, mode)
 
@@ -243,7 +276,10 @@ class SimService:
                 control, mode = FULL_BRAKE, "watchdog"
             else:
                 command = latest[0]
-                control, mode = adapters.control_of(command), (command.mode.value if command.mode else command.source)
+                control, mode = (
+                    adapters.control_of(command),
+                    (command.mode.value if command.mode else command.source),
+                )
             self._advance(world, control, mode)
             next_t += world.dt
             delay = next_t - time.monotonic()
@@ -255,8 +291,15 @@ class SimService:
     def _advance(self, world: World, control: Control, mode: str) -> None:
         self._mode_time[mode] = self._mode_time.get(mode, 0.0) + world.dt
         if world.tick % self.config.trace_every_ticks == 0:
-            self._trace.append([round(world.t, 2), round(world.ego.x, 2), round(world.ego.y, 2),
-                                round(world.ego.v, 2), mode])
+            self._trace.append(
+                [
+                    round(world.t, 2),
+                    round(world.ego.x, 2),
+                    round(world.ego.y, 2),
+                    round(world.ego.v, 2),
+                    mode,
+                ]
+            )
         for event in world.step(control):
             self.events_pub.put(adapters.sim_event(world, event))
 
@@ -273,18 +316,35 @@ class SimService:
             "npc_collisions": world.physics.npc_contacts,
             "npc_respawns": world.traffic.respawns,
             "trace": self._trace,
-            "route_xy": [[round(float(x), 1), round(float(y), 1)] for x, y in world.route.dense[::5]],
-            "scenarios": [{"id": s.id, "type": s.kind.value, "trigger_m": s.trigger_m, "fired": s.fired}
-                          for s in world.scenarios],
+            "route_xy": [
+                [round(float(x), 1), round(float(y), 1)]
+                for x, y in world.route.dense[::5]
+            ],
+            "scenarios": [
+                {
+                    "id": s.id,
+                    "type": s.kind.value,
+                    "trigger_m": s.trigger_m,
+                    "fired": s.fired,
+                }
+                for s in world.scenarios
+            ],
         }
         self.record = world.scorer.finish(
-            duration_system_s=time.monotonic() - self._started, failure=failure, extra=extra
+            duration_system_s=time.monotonic() - self._started,
+            failure=failure,
+            extra=extra,
         )
         self.state = SimState.ENDED
         status = self.record["status"]
-        _log.info("route ended", route=world.spec.id, status=status,
-                  ds=round(self.record["scores"]["score_composed"], 2),
-                  rc=round(self.record["scores"]["score_route"], 2), ticks=world.tick)
+        _log.info(
+            "route ended",
+            route=world.spec.id,
+            status=status,
+            ds=round(self.record["scores"]["score_composed"], 2),
+            rc=round(self.record["scores"]["score_route"], 2),
+            ticks=world.tick,
+        )
         try:
             self._event(world, EventKind.ROUTE_ENDED, status)
         except Exception:

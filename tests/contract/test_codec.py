@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from schemas import MESSAGES, ControlCommand, DecodeError, SensorFrame, decode, encode
 from schemas.base import Message
+from services.eval.bench import sample_sensor_frame
 from tests.strategies import models
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
@@ -124,29 +125,7 @@ def test_wrong_dtype_is_refused_at_construction() -> None:
         sensor_frame(camera_front=np.zeros((128, 4), np.float64))
 
 
-def sensor_frame(**overrides: object) -> SensorFrame:
-    rng = np.random.default_rng(0)
-    values: dict[str, object] = dict(
-        tick=7,
-        sim_time_s=0.35,
-        lidar_bev=rng.integers(0, 255, (3, 128, 128), dtype=np.uint8),
-        bev_m_per_px=0.375,
-        bev_ego_row_px=96,
-        bev_ego_col_px=64,
-        camera_front=rng.random((128, 4), dtype=np.float32),
-        camera_left=rng.random((128, 4), dtype=np.float32),
-        camera_right=rng.random((128, 4), dtype=np.float32),
-        camera_fov_deg=60.0,
-        camera_yaws_deg=[0.0, 60.0, -60.0],
-        speed_mps=4.2,
-        gnss_x_m=10.0,
-        gnss_y_m=-3.0,
-        compass_rad=0.3,
-        route_xy_m=rng.random((30, 2), dtype=np.float32),
-        route_commands=np.full(30, 4, np.uint8),
-    )
-    values.update(overrides)
-    return SensorFrame(**values)
+sensor_frame = sample_sensor_frame
 
 
 def test_sensor_frame_codec_cost_is_reported() -> None:

@@ -15,10 +15,31 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Footprints", "PathHits", "footprints", "path_hits", "SAMPLE_Q_M"]
+__all__ = ["SAMPLE_Q_M", "Footprints", "PathHits", "footprints", "path_hits"]
 
 SAMPLE_Q_M = np.array(
-    [1.0, 2.5, 4.0, 5.5, 7.0, 8.5, 10.0, 12.0, 14.0, 16.5, 19.0, 22.0, 25.0, 29.0, 33.0, 38.0, 44.0, 50.0, 58.0, 66.0]
+    [
+        1.0,
+        2.5,
+        4.0,
+        5.5,
+        7.0,
+        8.5,
+        10.0,
+        12.0,
+        14.0,
+        16.5,
+        19.0,
+        22.0,
+        25.0,
+        29.0,
+        33.0,
+        38.0,
+        44.0,
+        50.0,
+        58.0,
+        66.0,
+    ]
 )
 """Distances ahead of a vehicle's centre where its path is sampled [m]."""
 
@@ -85,7 +106,7 @@ class PathHits:
     """First blocking footprint along each path (or none)."""
 
     q_m: np.ndarray
-    """Distance ahead of the driver's centre of the first blocked sample (inf: clear)."""
+    """Distance from the driver's centre to its first blocked sample (inf: clear)."""
     owner: np.ndarray
     """Actor id of the blocker (-1: clear)."""
     speed_along_mps: np.ndarray
@@ -126,8 +147,14 @@ def path_hits(
         reach = np.full(n, look)
     rel = feet.centres[None, :, :] - origin[:, None, :]
     dist2 = rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1]
-    fwd = rel[..., 0] * np.cos(heading)[:, None] + rel[..., 1] * np.sin(heading)[:, None]
-    cand = (dist2 < (reach * reach)[:, None]) & (fwd > -3.0) & (feet.owner[None, :] != self_ids[:, None])
+    fwd = (
+        rel[..., 0] * np.cos(heading)[:, None] + rel[..., 1] * np.sin(heading)[:, None]
+    )
+    cand = (
+        (dist2 < (reach * reach)[:, None])
+        & (fwd > -3.0)
+        & (feet.owner[None, :] != self_ids[:, None])
+    )
     if ignore is not None:
         cand &= ~ignore
     pi, ci = np.nonzero(cand)
@@ -140,7 +167,9 @@ def path_hits(
     if feet.time_s is not None and speed is not None:
         t_circle = feet.time_s[ci]
         arrive = q[None, :] / np.maximum(speed[pi], 1.5)[:, None]
-        timely = (t_circle[:, None] == 0.0) | (np.abs(arrive - t_circle[:, None]) < PREDICTION_TOLERANCE_S)
+        timely = (t_circle[:, None] == 0.0) | (
+            np.abs(arrive - t_circle[:, None]) < PREDICTION_TOLERANCE_S
+        )
         inside &= timely
     any_hit = inside.any(axis=1)
     first_k = np.argmax(inside, axis=1)
@@ -155,5 +184,7 @@ def path_hits(
     q_hit[pi] = np.maximum(hit_q, 0.0)
     owner[pi] = feet.owner[ci]
     h = sample_heading[pi, first_k]
-    speed_along[pi] = feet.velocity[ci, 0] * np.cos(h) + feet.velocity[ci, 1] * np.sin(h)
+    speed_along[pi] = feet.velocity[ci, 0] * np.cos(h) + feet.velocity[ci, 1] * np.sin(
+        h
+    )
     return PathHits(q_hit, owner, speed_along)

@@ -42,12 +42,14 @@ def cumulative_length(points: Array) -> Array:
 def resample(points: Array, step_m: float) -> Array:
     """The polyline resampled at (at most) ``step_m`` spacing, ends kept."""
     points = np.asarray(points, dtype=np.float64)
-    keep = np.concatenate(([True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9))
+    keep = np.concatenate(
+        ([True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9)
+    )
     points = points[keep]
     if len(points) < 2:
         raise ValueError("a polyline needs two distinct points")
     s = cumulative_length(points)
-    count = max(2, int(math.ceil(s[-1] / step_m)) + 1)
+    count = max(2, math.ceil(s[-1] / step_m) + 1)
     samples = np.linspace(0.0, s[-1], count)
     return np.column_stack(
         (np.interp(samples, s, points[:, 0]), np.interp(samples, s, points[:, 1]))
@@ -63,7 +65,9 @@ def catmull_rom(control: Array, step_m: float = 1.0) -> Array:
     control = np.asarray(control, dtype=np.float64)
     if len(control) < 3:
         return resample(control, step_m)
-    padded = np.vstack((2 * control[0] - control[1], control, 2 * control[-1] - control[-2]))
+    padded = np.vstack(
+        (2 * control[0] - control[1], control, 2 * control[-1] - control[-2])
+    )
     out = [control[:1]]
     for i in range(1, len(padded) - 2):
         p0, p1, p2, p3 = padded[i - 1 : i + 3]
@@ -71,7 +75,7 @@ def catmull_rom(control: Array, step_m: float = 1.0) -> Array:
         t1 = t0 + max(float(np.linalg.norm(p1 - p0)), 1e-6) ** 0.5
         t2 = t1 + max(float(np.linalg.norm(p2 - p1)), 1e-6) ** 0.5
         t3 = t2 + max(float(np.linalg.norm(p3 - p2)), 1e-6) ** 0.5
-        n = max(2, int(math.ceil(float(np.linalg.norm(p2 - p1)) / (step_m / 2))) + 1)
+        n = max(2, math.ceil(float(np.linalg.norm(p2 - p1)) / (step_m / 2)) + 1)
         t = np.linspace(t1, t2, n)[1:, None]
         a1 = (t1 - t) / (t1 - t0) * p0 + (t - t0) / (t1 - t0) * p1
         a2 = (t2 - t) / (t2 - t1) * p1 + (t - t1) / (t2 - t1) * p2
@@ -85,7 +89,7 @@ def catmull_rom(control: Array, step_m: float = 1.0) -> Array:
 def bezier(p0: Array, p1: Array, p2: Array, p3: Array, step_m: float = 0.5) -> Array:
     """A cubic Bezier curve sampled at about ``step_m``."""
     chord = float(np.linalg.norm(p3 - p0)) + float(np.linalg.norm(p2 - p1))
-    n = max(4, int(math.ceil(chord / step_m)) + 1)
+    n = max(4, math.ceil(chord / step_m) + 1)
     t = np.linspace(0.0, 1.0, n)[:, None]
     u = 1.0 - t
     curve = u**3 * p0 + 3 * u * u * t * p1 + 3 * u * t * t * p2 + t**3 * p3
@@ -109,14 +113,18 @@ def to_local(points: Array, x: float, y: float, yaw: float) -> Array:
     """World points into the frame at (x, y, yaw): x forward, y left."""
     c, s = math.cos(yaw), math.sin(yaw)
     d = np.asarray(points, dtype=np.float64) - (x, y)
-    return np.column_stack((d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c))
+    return np.column_stack(
+        (d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c)
+    )
 
 
 def to_world(points: Array, x: float, y: float, yaw: float) -> Array:
     """Points of the frame at (x, y, yaw) into the world."""
     c, s = math.cos(yaw), math.sin(yaw)
     p = np.asarray(points, dtype=np.float64)
-    return np.column_stack((x + p[..., 0] * c - p[..., 1] * s, y + p[..., 0] * s + p[..., 1] * c))
+    return np.column_stack(
+        (x + p[..., 0] * c - p[..., 1] * s, y + p[..., 0] * s + p[..., 1] * c)
+    )
 
 
 def box_corners(x: Array, y: Array, yaw: Array, length: Array, width: Array) -> Array:
@@ -126,7 +134,12 @@ def box_corners(x: Array, y: Array, yaw: Array, length: Array, width: Array) -> 
     hw = np.atleast_1d(width) / 2.0
     c, s = np.cos(yaw), np.sin(yaw)
     local = np.stack(
-        (np.stack((hl, hw), -1), np.stack((-hl, hw), -1), np.stack((-hl, -hw), -1), np.stack((hl, -hw), -1)),
+        (
+            np.stack((hl, hw), -1),
+            np.stack((-hl, hw), -1),
+            np.stack((-hl, -hw), -1),
+            np.stack((hl, -hw), -1),
+        ),
         axis=1,
     )
     wx = x[:, None] + local[..., 0] * c[:, None] - local[..., 1] * s[:, None]
@@ -187,13 +200,18 @@ class Polyline:
         """Point(s) at arc length ``s`` (clamped to the ends)."""
         s = np.clip(s, 0.0, self.length)
         return np.stack(
-            (np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1])),
+            (
+                np.interp(s, self.s, self.points[:, 0]),
+                np.interp(s, self.s, self.points[:, 1]),
+            ),
             axis=-1,
         )
 
     def heading_at(self, s: float | Array) -> float | Array:
         """Heading of the segment containing ``s``."""
-        idx = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self._seg_heading) - 1)
+        idx = np.clip(
+            np.searchsorted(self.s, s, side="right") - 1, 0, len(self._seg_heading) - 1
+        )
         return self._seg_heading[idx]
 
     def project(self, x: float, y: float) -> tuple[float, float]:

@@ -47,11 +47,13 @@ MODE_COLOURS = {
 
 
 class _Canvas:
-    def __init__(self, bounds: tuple[float, float, float, float], px_per_m: float) -> None:
+    def __init__(
+        self, bounds: tuple[float, float, float, float], px_per_m: float
+    ) -> None:
         self.x0, self.y0, x1, y1 = bounds
         self.k = px_per_m
-        self.w = int(math.ceil((x1 - self.x0) * px_per_m))
-        self.h = int(math.ceil((y1 - self.y0) * px_per_m))
+        self.w = math.ceil((x1 - self.x0) * px_per_m)
+        self.h = math.ceil((y1 - self.y0) * px_per_m)
         self.image = Image.new("RGB", (self.w, self.h), _BG)
         self.draw = ImageDraw.Draw(self.image)
 
@@ -61,15 +63,29 @@ class _Canvas:
         v = self.h - (pts[:, 1] - self.y0) * self.k
         return list(zip(u.tolist(), v.tolist(), strict=True))
 
-    def polygon(self, pts: np.ndarray, fill: tuple, outline: tuple | None = None) -> None:
+    def polygon(
+        self, pts: np.ndarray, fill: tuple, outline: tuple | None = None
+    ) -> None:
         if len(pts) >= 3:
             self.draw.polygon(self.px(pts), fill=fill, outline=outline)
 
     def line(self, pts: np.ndarray, fill: tuple, width_m: float) -> None:
         if len(pts) >= 2:
-            self.draw.line(self.px(pts), fill=fill, width=max(1, round(width_m * self.k)), joint="curve")
+            self.draw.line(
+                self.px(pts),
+                fill=fill,
+                width=max(1, round(width_m * self.k)),
+                joint="curve",
+            )
 
-    def dashed(self, pts: np.ndarray, fill: tuple, width_m: float, on_m: float = 3.0, off_m: float = 6.0) -> None:
+    def dashed(
+        self,
+        pts: np.ndarray,
+        fill: tuple,
+        width_m: float,
+        on_m: float = 3.0,
+        off_m: float = 6.0,
+    ) -> None:
         d = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         s = np.concatenate(([0.0], np.cumsum(d)))
         on = (s % (on_m + off_m)) < on_m
@@ -82,8 +98,10 @@ class _Canvas:
                     self.line(pts[start : i + 1], fill, width_m)
                 start = None
 
-    def dot(self, p: np.ndarray, radius_m: float, fill: tuple, outline: tuple | None = None) -> None:
-        (u, v), = self.px(p)
+    def dot(
+        self, p: np.ndarray, radius_m: float, fill: tuple, outline: tuple | None = None
+    ) -> None:
+        ((u, v),) = self.px(p)
         r = max(2.0, radius_m * self.k)
         self.draw.ellipse((u - r, v - r, u + r, v + r), fill=fill, outline=outline)
 
@@ -116,11 +134,14 @@ def render_town(
         pts = lane.centre.points
         left = offset_polyline(pts, lane.width_m / 2)
         right = offset_polyline(pts, -lane.width_m / 2)
-        canvas.polygon(np.vstack((left, right[::-1])), _JUNCTION if lane.is_connector else _ASPHALT)
+        canvas.polygon(
+            np.vstack((left, right[::-1])), _JUNCTION if lane.is_connector else _ASPHALT
+        )
     for x, y, yaw in town.parking_spots:
         c, s = math.cos(yaw), math.sin(yaw)
         d = np.array([c, s]) * 2.9
-        canvas.line(np.array([[x, y] - d, [x, y] + d]), (80, 80, 86), 2.2)
+        p = np.array([x, y])
+        canvas.line(np.array([p - d, p + d]), (80, 80, 86), 2.2)
     _draw_markings(canvas, town, _PAINT, _YELLOW, 0.15)
     _draw_crossings(canvas, town, _PAINT)
     for poly in town.buildings:
@@ -140,30 +161,62 @@ def render_town(
         start = 0
         for i in range(1, len(driven) + 1):
             if i == len(driven) or modes[i] != modes[start]:
-                canvas.line(driven[max(start - 1, 0) : i], MODE_COLOURS.get(modes[start], (255, 255, 255)), 0.8)
+                canvas.line(
+                    driven[max(start - 1, 0) : i],
+                    MODE_COLOURS.get(modes[start], (255, 255, 255)),
+                    0.8,
+                )
                 start = i
     font = ImageFont.load_default()
     for point, label in triggers:
         canvas.dot(point, 3.5, (255, 60, 180), outline=(0, 0, 0))
-        (u, v), = canvas.px(point)
-        canvas.draw.text((u + 6, v - 6), label, fill=(255, 255, 255), font=font, stroke_width=2, stroke_fill=(0, 0, 0))
+        ((u, v),) = canvas.px(point)
+        canvas.draw.text(
+            (u + 6, v - 6),
+            label,
+            fill=(255, 255, 255),
+            font=font,
+            stroke_width=2,
+            stroke_fill=(0, 0, 0),
+        )
     for junction in town.junctions:
-        (u, v), = canvas.px(junction.centre)
-        canvas.draw.text((u - 6, v - 5), junction.node, fill=(255, 255, 0), font=font, stroke_width=1, stroke_fill=(0, 0, 0))
+        ((u, v),) = canvas.px(junction.centre)
+        canvas.draw.text(
+            (u - 6, v - 5),
+            junction.node,
+            fill=(255, 255, 0),
+            font=font,
+            stroke_width=1,
+            stroke_fill=(0, 0, 0),
+        )
     if title:
-        canvas.draw.text((10, 10), title, fill=(255, 255, 255), font=font, stroke_width=2, stroke_fill=(0, 0, 0))
+        canvas.draw.text(
+            (10, 10),
+            title,
+            fill=(255, 255, 255),
+            font=font,
+            stroke_width=2,
+            stroke_fill=(0, 0, 0),
+        )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     canvas.image.save(out)
     return out
 
 
-def _draw_markings(canvas: _Canvas, town: Town, paint: tuple, yellow: tuple, width_m: float) -> None:
+def _draw_markings(
+    canvas: _Canvas, town: Town, paint: tuple, yellow: tuple, width_m: float
+) -> None:
     """Lane paint: dashed, solid and double solid lines along driving lanes."""
     for lane in town.driving_lanes():
         pts = lane.centre.points
         for side, marking in ((1, lane.left_marking), (-1, lane.right_marking)):
-            if side == 1 and lane.left_id >= 0 and not lane.left_same_direction and lane.left_id < lane.id:
+            if (
+                side == 1
+                and lane.left_id >= 0
+                and not lane.left_same_direction
+                and lane.left_id < lane.id
+            ):
                 continue  # the shared centre line is drawn once
             edge = offset_polyline(pts, side * lane.width_m / 2)
             if marking is LaneMarking.DASHED:
@@ -172,8 +225,16 @@ def _draw_markings(canvas: _Canvas, town: Town, paint: tuple, yellow: tuple, wid
             elif marking in (LaneMarking.SOLID, LaneMarking.KERB):
                 canvas.line(edge, paint, width_m)
             elif marking is LaneMarking.DOUBLE_SOLID:
-                canvas.line(offset_polyline(pts, side * (lane.width_m / 2 - 0.12)), yellow, width_m * 0.8)
-                canvas.line(offset_polyline(pts, side * (lane.width_m / 2 + 0.12)), yellow, width_m * 0.8)
+                canvas.line(
+                    offset_polyline(pts, side * (lane.width_m / 2 - 0.12)),
+                    yellow,
+                    width_m * 0.8,
+                )
+                canvas.line(
+                    offset_polyline(pts, side * (lane.width_m / 2 + 0.12)),
+                    yellow,
+                    width_m * 0.8,
+                )
 
 
 def _draw_crossings(canvas: _Canvas, town: Town, paint: tuple) -> None:
@@ -184,7 +245,17 @@ def _draw_crossings(canvas: _Canvas, town: Town, paint: tuple) -> None:
         n = max(2, int(np.linalg.norm(across) / 1.0))
         for i in range(0, n, 2):
             t0, t1 = i / n, (i + 1) / n
-            canvas.polygon(np.array([a + across * t0, a + across * t1, d + (c - d) * t1, d + (c - d) * t0]), paint)
+            canvas.polygon(
+                np.array(
+                    [
+                        a + across * t0,
+                        a + across * t1,
+                        d + (c - d) * t1,
+                        d + (c - d) * t0,
+                    ]
+                ),
+                paint,
+            )
     for group in town.signal_groups:
         for line in group.stop_lines:
             canvas.line(line, paint, 0.5)
@@ -198,7 +269,9 @@ GROUND_ASPHALT = 70
 GROUND_PAINT = 255
 
 
-def ground_raster(town: Town, m_per_px: float) -> tuple[np.ndarray, tuple[float, float]]:
+def ground_raster(
+    town: Town, m_per_px: float
+) -> tuple[np.ndarray, tuple[float, float]]:
     """LiDAR ground intensity of the whole town: uint8 (rows, cols) and its
     world origin (x at column 0, y at the bottom row). Paint returns
     strongest, asphalt medium, sidewalks and kerbs weakly, grass least."""

@@ -108,17 +108,23 @@ def idm_accel(
     headway_s: np.ndarray | float,
     jam_m: np.ndarray | float,
 ) -> np.ndarray:
-    """IDM acceleration; ``gap`` bumper to bumper (inf: free road), ``dv = v - v_leader``."""
+    """IDM acceleration; ``gap`` bumper to bumper (inf: free), ``dv = v - v_leader``."""
     v0 = np.maximum(v0, 0.01)
     free = 1.0 - np.power(np.clip(v / v0, 0.0, 10.0), IDM_DELTA)
-    s_star = jam_m + np.maximum(0.0, v * headway_s + v * dv / (2.0 * np.sqrt(a_max * b_comf)))
+    s_star = jam_m + np.maximum(
+        0.0, v * headway_s + v * dv / (2.0 * np.sqrt(a_max * b_comf))
+    )
     with np.errstate(divide="ignore", invalid="ignore"):
-        interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.05)) ** 2, 0.0)
+        interaction = np.where(
+            np.isfinite(gap), (s_star / np.maximum(gap, 0.05)) ** 2, 0.0
+        )
     acc = a_max * (free - interaction)
     return np.clip(acc, -IDM_MAX_DECEL_MPS2, a_max)
 
 
-def time_to_cover(distance_m: float, v: float, v_max: float, accel: float = 2.0) -> float:
+def time_to_cover(
+    distance_m: float, v: float, v_max: float, accel: float = 2.0
+) -> float:
     """Time to cover ``distance_m`` from speed ``v``, accelerating up to ``v_max``."""
     if distance_m <= 0:
         return 0.0

@@ -44,7 +44,10 @@ class LaneTable:
         )
         self.is_connector = np.array([lane.is_connector for lane in town.lanes])
         self.stop_s = np.array(
-            [lane.stop_s_m if lane.stop_s_m is not None else lane.length for lane in town.lanes]
+            [
+                lane.stop_s_m if lane.stop_s_m is not None else lane.length
+                for lane in town.lanes
+            ]
         )
         """Where cars stop before the junction at each lane's end [m]."""
         self.signal_group = np.full(len(town.lanes), -1, dtype=np.int64)
@@ -59,7 +62,9 @@ class LaneTable:
         seg_heading = np.arctan2(d[:, 1], d[:, 0])
         self.seg_heading = np.append(seg_heading, seg_heading[-1])
 
-    def _segment(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _segment(
+        self, lane: np.ndarray, s: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         s = np.clip(s, 0.0, self.length[lane])
         i = np.searchsorted(self.key, lane * KEY_SPAN + s, side="right") - 1
         i = np.clip(i, self.start[lane], self.start[lane] + self.count[lane] - 2)

@@ -67,6 +67,8 @@ class Walker:
     s: float = 0.0
     forward: bool = True
     waiting_s: float = 0.0
+    pending: tuple[int, bool] | None = None
+    """The edge chosen next (kept while waiting to cross)."""
     background: bool = True
     kind: ActorKind = ActorKind.PEDESTRIAN
     length_m: float = 0.6
@@ -75,7 +77,9 @@ class Walker:
     """Scripted path (K, 2); walked once from ``start_s``."""
     script_s: np.ndarray | None = None
     start_s: float = math.inf
-    colour: np.ndarray = field(default_factory=lambda: np.array([0.8, 0.5, 0.3], np.float32))
+    colour: np.ndarray = field(
+        default_factory=lambda: np.array([0.8, 0.5, 0.3], np.float32)
+    )
 
 
 class Pedestrians:
@@ -93,10 +97,12 @@ class Pedestrians:
         keys: dict[tuple[int, int], int] = {}
 
         def node(p: np.ndarray) -> int:
-            key = (int(round(p[0] / 1.5)), int(round(p[1] / 1.5)))
+            key = (round(p[0] / 1.5), round(p[1] / 1.5))
             return keys.setdefault(key, len(keys))
 
-        crossings = {tuple(np.round(cw.ends[0], 3)): cw.id for cw in self.town.crosswalks}
+        crossings = {
+            tuple(np.round(cw.ends[0], 3)): cw.id for cw in self.town.crosswalks
+        }
         for path in self.town.walk_paths:
             if len(path) < 2 or cumulative_length(path)[-1] < 0.5:
                 continue
@@ -109,16 +115,27 @@ class Pedestrians:
 
     def add_background(self, aid: int) -> Walker | None:
         """A walker somewhere on the sidewalks (None if the town has none)."""
-        sidewalks = [i for i, e in enumerate(self.edges) if e.crosswalk < 0 and e.length > 10]
+        sidewalks = [
+            i for i, e in enumerate(self.edges) if e.crosswalk < 0 and e.length > 10
+        ]
         if not sidewalks:
             return None
         e = sidewalks[int(self.rng.integers(0, len(sidewalks)))]
         edge = self.edges[e]
         s = float(self.rng.uniform(0, edge.length))
         p = self._pos(edge, s)
-        w = Walker(aid, float(p[0]), float(p[1]), speed_mps=float(self.rng.uniform(1.0, 1.6)),
-                   edge=e, s=s, forward=bool(self.rng.random() < 0.5))
-        w.colour = np.clip(np.array([0.6, 0.4, 0.3]) + self.rng.normal(0, 0.15, 3), 0, 1).astype(np.float32)
+        w = Walker(
+            aid,
+            float(p[0]),
+            float(p[1]),
+            speed_mps=float(self.rng.uniform(1.0, 1.6)),
+            edge=e,
+            s=s,
+            forward=bool(self.rng.random() < 0.5),
+        )
+        w.colour = np.clip(
+            np.array([0.6, 0.4, 0.3]) + self.rng.normal(0, 0.15, 3), 0, 1
+        ).astype(np.float32)
         self.walkers.append(w)
         return w
 
@@ -130,9 +147,18 @@ class Pedestrians:
         start_s: float = math.inf,
         kind: ActorKind = ActorKind.PEDESTRIAN,
     ) -> Walker:
-        """A walker (or cyclist) that follows ``path`` once from sim time ``start_s``."""
-        w = Walker(aid, float(path[0, 0]), float(path[0, 1]), speed_mps=speed_mps, background=False,
-                   script=np.asarray(path, float), script_s=cumulative_length(path), start_s=start_s, kind=kind)
+        """A walker (or cyclist) following ``path`` once from sim time ``start_s``."""
+        w = Walker(
+            aid,
+            float(path[0, 0]),
+            float(path[0, 1]),
+            speed_mps=speed_mps,
+            background=False,
+            script=np.asarray(path, float),
+            script_s=cumulative_length(path),
+            start_s=start_s,
+            kind=kind,
+        )
         if kind is ActorKind.BICYCLE:
             w.length_m, w.width_m = 1.8, 0.7
             w.colour = np.array([0.1, 0.5, 0.9], np.float32)
@@ -145,14 +171,23 @@ class Pedestrians:
     def _pos(edge: _Edge, s: float) -> tuple[float, float]:
         return edge.at(s)
 
-    def _crossing_clear(self, cw_id: int, t: float, signal_states: np.ndarray, vehicles: np.ndarray,
-                        crossing_time_s: float) -> bool:
+    def _crossing_clear(
+        self,
+        cw_id: int,
+        t: float,
+        signal_states: np.ndarray,
+        vehicles: np.ndarray,
+        crossing_time_s: float,
+    ) -> bool:
         cw = self.town.crosswalks[cw_id]
         for lane_id in cw.lane_ids:
             group = self.town.signal_of_lane.get(lane_id)
             if group is not None:
                 g = self.town.signal_groups[group]
-                if signal_states[group] != SignalState.RED or g.time_to_change_s(t) < crossing_time_s + 2.0:
+                if (
+                    signal_states[group] != SignalState.RED
+                    or g.time_to_change_s(t) < crossing_time_s + 2.0
+                ):
                     return False
         centre = cw.polygon.mean(axis=0)
         if len(vehicles) == 0:
@@ -166,7 +201,9 @@ class Pedestrians:
         near = dist < 8.0
         return not bool(((eta < CROSS_GAP_S) | near).any())
 
-    def step(self, dt: float, t: float, signal_states: np.ndarray, vehicles: np.ndarray) -> None:
+    def step(
+        self, dt: float, t: float, signal_states: np.ndarray, vehicles: np.ndarray
+    ) -> None:
         """Advance every walker. ``vehicles`` rows: x, y, yaw, speed."""
         for w in self.walkers:
             if w.script is not None:
@@ -187,26 +224,41 @@ class Pedestrians:
         d = w.script[i] - w.script[i - 1]
         w.yaw = math.atan2(d[1], d[0])
 
-    def _step_walker(self, w: Walker, dt: float, t: float, signal_states: np.ndarray, vehicles: np.ndarray) -> None:
+    def _step_walker(
+        self,
+        w: Walker,
+        dt: float,
+        t: float,
+        signal_states: np.ndarray,
+        vehicles: np.ndarray,
+    ) -> None:
         edge = self.edges[w.edge]
         end = edge.length if w.forward else 0.0
         remaining = abs(end - w.s)
         if remaining < 1e-6:
-            nxt = self._choose_next(w)
-            if nxt is None:
+            if w.pending is None:
+                w.pending = self._choose_next(w)
+            if w.pending is None:
                 w.forward = not w.forward
                 return
-            e, forward = nxt
+            e, forward = w.pending
             cw = self.edges[e].crosswalk
-            crossing_time = self.edges[e].length / w.speed_mps
-            if cw >= 0 and not self._crossing_clear(cw, t, signal_states, vehicles, crossing_time):
+            if cw >= 0:
                 w.waiting_s += dt
                 w.v = 0.0
-                if w.waiting_s > 60.0:
-                    w.waiting_s = 0.0
-                    w.forward = not w.forward
-                return
+                # a waiting walker looks again four times a second
+                if w.waiting_s % 0.25 >= dt * 1.01 and w.waiting_s > dt * 1.01:
+                    return
+                crossing_time = self.edges[e].length / max(w.speed_mps, 0.1)
+                if not self._crossing_clear(
+                    cw, t, signal_states, vehicles, crossing_time
+                ):
+                    if w.waiting_s > 60.0:
+                        w.waiting_s, w.pending = 0.0, None
+                        w.forward = not w.forward
+                    return
             w.waiting_s = 0.0
+            w.pending = None
             w.edge, w.forward = e, forward
             w.s = 0.0 if forward else self.edges[e].length
             edge = self.edges[e]

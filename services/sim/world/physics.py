@@ -49,6 +49,8 @@ class Physics:
         self.npc_pairs: list[tuple[int, int]] = []
         """Actor ids of NPC vehicle pairs that touched (diagnostics)."""
         self._bodies: dict[int, tuple[pymunk.Body, pymunk.Shape]] = {}
+        self._last_ids: np.ndarray | None = None
+        self._last_pose = np.zeros((0, 3))
         for poly in buildings:
             shape = pymunk.Poly(self.space.static_body, [tuple(p) for p in poly])
             shape.collision_type = STATIC
@@ -58,15 +60,21 @@ class Physics:
         self.space.on_collision(EGO, None, begin=self._ego_begin)
         self.space.on_collision(VEHICLE, VEHICLE, begin=self._npc_begin)
 
-    def _ego_begin(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
+    def _ego_begin(
+        self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object
+    ) -> None:
         a, b = arbiter.shapes
         other = b if a.collision_type == EGO else a
-        kind = {VEHICLE: "vehicle", PEDESTRIAN: "pedestrian"}.get(other.collision_type, "static")
+        kind = {VEHICLE: "vehicle", PEDESTRIAN: "pedestrian"}.get(
+            other.collision_type, "static"
+        )
         # like the Leaderboard, static hits carry no id (deduplicated by place only)
         other_id = None if kind == "static" else other.actor_id
         self.contacts.append(Contact(other_id, kind, other.label))
 
-    def _npc_begin(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
+    def _npc_begin(
+        self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object
+    ) -> None:
         self.npc_contacts += 1
         a, b = arbiter.shapes
         self.npc_pairs.append((a.actor_id, b.actor_id))
@@ -82,7 +90,23 @@ class Physics:
         width: np.ndarray,
         ego_id: int,
     ) -> None:
-        """Create, move and drop bodies so the space matches these actors."""
+        """Create, move and drop bodies so the space matches these actors.
+
+        Only bodies whose pose changed since the last call are touched
+        (parked cars and props cost nothing per tick).
+        """
+        pose = np.column_stack((x, y, yaw))
+        same_ids = self._last_ids is not None and np.array_equal(ids, self._last_ids)
+        if same_ids:
+            moved = np.flatnonzero(np.any(pose != self._last_pose, axis=1))
+            for k in moved:
+                body = self._bodies[int(ids[k])][0]
+                body.position = (float(x[k]), float(y[k]))
+                body.angle = float(yaw[k])
+            self._last_pose = pose
+            return
+        self._last_ids = ids.copy()
+        self._last_pose = pose
         seen = set()
         for k in range(len(ids)):
             aid = int(ids[k])
@@ -94,12 +118,19 @@ class Physics:
                 if kind == int(ActorKind.PEDESTRIAN):
                     shape: pymunk.Shape = pymunk.Circle(body, float(width[k]) / 2)
                 else:
-                    shape = pymunk.Poly.create_box(body, (float(length[k]), float(width[k])))
-                shape.collision_type = EGO if aid == ego_id else _TYPE_OF_KIND.get(kind, STATIC)
+                    shape = pymunk.Poly.create_box(
+                        body, (float(length[k]), float(width[k]))
+                    )
+                shape.collision_type = (
+                    EGO if aid == ego_id else _TYPE_OF_KIND.get(kind, STATIC)
+                )
                 shape.actor_id = aid
-                shape.label = {VEHICLE: "vehicle", PEDESTRIAN: "walker", STATIC: "static.prop", EGO: "ego"}[
-                    shape.collision_type
-                ]
+                shape.label = {
+                    VEHICLE: "vehicle",
+                    PEDESTRIAN: "walker",
+                    STATIC: "static.prop",
+                    EGO: "ego",
+                }[shape.collision_type]
                 self.space.add(body, shape)
                 entry = (body, shape)
                 self._bodies[aid] = entry

@@ -231,8 +231,8 @@ class LaneIndex:
 
     def candidates(self, x: float, y: float, radius_m: float) -> np.ndarray:
         """Segment indices whose cells lie within ``radius_m`` of (x, y)."""
-        r = int(math.ceil(radius_m / self.CELL_M))
-        cx, cy = int(math.floor(x / self.CELL_M)), int(math.floor(y / self.CELL_M))
+        r = math.ceil(radius_m / self.CELL_M)
+        cx, cy = math.floor(x / self.CELL_M), math.floor(y / self.CELL_M)
         cached = self._block_cache.get((cx, cy, r))
         if cached is not None:
             return cached
@@ -274,7 +274,14 @@ class LaneIndex:
             seg = self.b[i] - self.a[i]
             cross = seg[0] * (y - self.a[i][1]) - seg[1] * (x - self.a[i][0])
             offset = float(dist[k]) * (1.0 if cross >= 0 else -1.0)
-            out.append((lane, float(self.s0[i] + t[k] * self.seg_len[i]), offset, float(dist[k])))
+            out.append(
+                (
+                    lane,
+                    float(self.s0[i] + t[k] * self.seg_len[i]),
+                    offset,
+                    float(dist[k]),
+                )
+            )
         return out
 
 

@@ -74,7 +74,9 @@ class PlannedRoute:
         """A point on the dense route ``distance_m`` from its start."""
         s = cumulative_length(self.dense)
         d = float(np.clip(distance_m, 0.0, s[-1]))
-        return np.array([np.interp(d, s, self.dense[:, 0]), np.interp(d, s, self.dense[:, 1])])
+        return np.array(
+            [np.interp(d, s, self.dense[:, 0]), np.interp(d, s, self.dense[:, 1])]
+        )
 
     def heading_at(self, distance_m: float) -> float:
         s = cumulative_length(self.dense)
@@ -117,8 +119,12 @@ def plan_route(town: Town, spec: RouteSpec) -> PlannedRoute:
                 if out in roads[i + 1]:
                     options.append((k, roads[i + 1].index(out), conn))
         if not options:
-            raise _err(spec, "path", f"no movement from {spec.path[i]}-{spec.path[i + 1]} "
-                       f"towards {spec.path[i + 2]} at {spec.path[i + 1]}")
+            raise _err(
+                spec,
+                "path",
+                f"no movement from {spec.path[i]}-{spec.path[i + 1]} "
+                f"towards {spec.path[i + 2]} at {spec.path[i + 1]}",
+            )
         links.append(options)
     # dynamic programme over entry lane indices: cost = lane changes still needed
     cost: list[dict[int, float]] = [dict() for _ in roads]
@@ -143,7 +149,9 @@ def plan_route(town: Town, spec: RouteSpec) -> PlannedRoute:
         last_len = town.lanes[lanes[exit_k]].length
         s1 = spec.end_frac * last_len if i == len(roads) - 1 else last_len
         if s1 - s0 < 1.0:
-            raise _err(spec, "start_frac/end_frac", "the route has no length on its first road")
+            raise _err(
+                spec, "start_frac/end_frac", "the route has no length on its first road"
+            )
         pieces.extend(_road_pieces(town, lanes, entry, exit_k, s0, s1, spec))
         if i < len(roads) - 1:
             _, k_out, conn = choice[i][entry]
@@ -152,7 +160,15 @@ def plan_route(town: Town, spec: RouteSpec) -> PlannedRoute:
     return _assemble(town, spec, pieces)
 
 
-def _road_pieces(town: Town, lanes: list[int], entry: int, exit_k: int, s0: float, s1: float, spec: RouteSpec) -> list[Piece]:
+def _road_pieces(
+    town: Town,
+    lanes: list[int],
+    entry: int,
+    exit_k: int,
+    s0: float,
+    s1: float,
+    spec: RouteSpec,
+) -> list[Piece]:
     changes = abs(exit_k - entry)
     if changes == 0:
         return [Piece(lanes[entry], s0, s1)]
@@ -162,7 +178,12 @@ def _road_pieces(town: Town, lanes: list[int], entry: int, exit_k: int, s0: floa
     if start < s0 + 5.0:
         start = s0 + 5.0
         if start + need > s1:
-            raise _err(spec, "path", f"road too short for {changes} lane change(s) on {town.lanes[lanes[entry]].from_node}-{town.lanes[lanes[entry]].to_node}")
+            raise _err(
+                spec,
+                "path",
+                f"road too short for {changes} lane change(s) on "
+                f"{town.lanes[lanes[entry]].from_node}-{town.lanes[lanes[entry]].to_node}",
+            )
     step = 1 if exit_k > entry else -1
     out = [Piece(lanes[entry], s0, start)]
     k = entry
@@ -175,7 +196,9 @@ def _road_pieces(town: Town, lanes: list[int], entry: int, exit_k: int, s0: floa
     return out
 
 
-def pieces_from_lanes(town: Town, lane_ids: list[int], start_s_m: float = 0.0) -> list[Piece]:
+def pieces_from_lanes(
+    town: Town, lane_ids: list[int], start_s_m: float = 0.0
+) -> list[Piece]:
     """Pieces that drive a lane sequence (as in ``PlannedRoute.lane_ids``):
     successive lanes follow each other, or are same-direction neighbours,
     which becomes a lane change placed as :func:`plan_route` places them."""
@@ -202,7 +225,9 @@ def pieces_from_lanes(town: Town, lane_ids: list[int], start_s_m: float = 0.0) -
             pieces.append(Piece(first.id, s0, start))
             s = start
             for k in range(i, j):
-                pieces.append(Piece(lane_ids[k], s, s + LANE_CHANGE_M, to_lane_id=lane_ids[k + 1]))
+                pieces.append(
+                    Piece(lane_ids[k], s, s + LANE_CHANGE_M, to_lane_id=lane_ids[k + 1])
+                )
                 s += LANE_CHANGE_M
             pieces.append(Piece(last.id, min(s, last.length), last.length))
         i, s0 = j + 1, 0.0
@@ -220,7 +245,7 @@ def _assemble(town: Town, spec: RouteSpec | None, pieces: list[Piece]) -> Planne
     plan: list[tuple[np.ndarray, NavCommand]] = []
     for piece in pieces:
         lane = town.lanes[piece.lane_id]
-        n = max(2, int(math.ceil((piece.s_end_m - piece.s_start_m) / 0.5)) + 1)
+        n = max(2, math.ceil((piece.s_end_m - piece.s_start_m) / 0.5) + 1)
         s = np.linspace(piece.s_start_m, piece.s_end_m, n)
         pts = lane.centre.position(s)
         lane_of = np.full(n, piece.lane_id)
@@ -229,19 +254,31 @@ def _assemble(town: Town, spec: RouteSpec | None, pieces: list[Piece]) -> Planne
             # lanes of one road are parallel offsets: the same s lines up across them
             t = (s - s[0]) / max(s[-1] - s[0], 1e-6)
             blend = 0.5 - 0.5 * np.cos(np.pi * t)
-            pts = pts * (1 - blend[:, None]) + target.centre.position(s) * blend[:, None]
+            pts = (
+                pts * (1 - blend[:, None]) + target.centre.position(s) * blend[:, None]
+            )
             lane_of = np.where(blend < 0.5, piece.lane_id, piece.to_lane_id)
-            side = NavCommand.CHANGE_LANE_LEFT if target.id == lane.left_id else NavCommand.CHANGE_LANE_RIGHT
+            side = (
+                NavCommand.CHANGE_LANE_LEFT
+                if target.id == lane.left_id
+                else NavCommand.CHANGE_LANE_RIGHT
+            )
             plan.append((pts[0], side))
             plan.append((pts[-1], NavCommand.LANE_FOLLOW))
         elif lane.is_connector:
             junction = town.junctions[lane.junction_id]
-            command = _TURN_COMMAND[lane.turn] if len(junction.connectors) > 2 and lane.turn else NavCommand.LANE_FOLLOW
+            command = (
+                _TURN_COMMAND[lane.turn]
+                if len(junction.connectors) > 2 and lane.turn
+                else NavCommand.LANE_FOLLOW
+            )
             plan.append((pts[0], command))
             plan.append((pts[-1], command))
         else:
             for d in np.arange(0.0, piece.s_end_m - piece.s_start_m, PLAN_SPACING_M):
-                plan.append((lane.centre.position(piece.s_start_m + d), NavCommand.LANE_FOLLOW))
+                plan.append(
+                    (lane.centre.position(piece.s_start_m + d), NavCommand.LANE_FOLLOW)
+                )
         chunks.append(pts)
         chunk_lanes.append(lane_of)
     raw = np.vstack(chunks)
@@ -258,7 +295,9 @@ def _assemble(town: Town, spec: RouteSpec | None, pieces: list[Piece]) -> Planne
     plan_xy = np.array([p for p, _ in plan], dtype=np.float64)
     plan_cmd = np.array([int(c) for _, c in plan], dtype=np.uint8)
     # drop plan points closer than 2 m to the previous one
-    keep_plan = np.concatenate(([True], np.linalg.norm(np.diff(plan_xy, axis=0), axis=1) > 2.0))
+    keep_plan = np.concatenate(
+        ([True], np.linalg.norm(np.diff(plan_xy, axis=0), axis=1) > 2.0)
+    )
     lane_ids: list[int] = []
     for lane_id in dense_lane.tolist():
         if not lane_ids or lane_ids[-1] != lane_id:

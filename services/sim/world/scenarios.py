@@ -20,12 +20,18 @@ import numpy as np
 
 from schemas.route import ScenarioSpec, ScenarioType
 from schemas.sim import ActorKind, TurnKind
-from services.sim.world.traffic import FLAG_HAZARD, FLAG_NO_LANE_CHANGE, FLAG_RUNS_RED, FLAG_STATIC, VehicleMode
+from services.sim.world.traffic import (
+    FLAG_HAZARD,
+    FLAG_NO_LANE_CHANGE,
+    FLAG_RUNS_RED,
+    FLAG_STATIC,
+    VehicleMode,
+)
 
 if TYPE_CHECKING:
     from services.sim.world.world import World
 
-__all__ = ["Scenario", "build_scenario", "SCENARIO_CLASSES"]
+__all__ = ["SCENARIO_CLASSES", "Scenario", "build_scenario"]
 
 
 class Scenario:
@@ -84,8 +90,15 @@ class ControlLoss(Scenario):
         self._next = 0
 
     def update(self, world: World) -> None:
-        while self._next < len(self._windows) and world.progress_m >= self._windows[self._next]:
-            world.control_noise(self.p("steer_std", 0.06), self.p("throttle_std", 0.08), self.p("duration_s", 2.0))
+        while (
+            self._next < len(self._windows)
+            and world.progress_m >= self._windows[self._next]
+        ):
+            world.control_noise(
+                self.p("steer_std", 0.06),
+                self.p("throttle_std", 0.08),
+                self.p("duration_s", 2.0),
+            )
             self._next += 1
         self.done = self._next >= len(self._windows)
 
@@ -97,7 +110,9 @@ class LeadVehicleBrake(Scenario):
 
     def trigger(self, world: World) -> None:
         lane, s = self._lane_spot(world, world.progress_m + self.p("ahead_m", 25.0))
-        self.slot = world.spawn_vehicle(lane, s, v=max(world.ego.v, 5.0), flags=FLAG_NO_LANE_CHANGE)
+        self.slot = world.spawn_vehicle(
+            lane, s, v=max(world.ego.v, 5.0), flags=FLAG_NO_LANE_CHANGE
+        )
         world.traffic.speed_override[self.slot] = self.p("speed_mps", 8.0)
         self.brake_at = world.t + self.p("drive_s", 4.0)
         self.release_at = math.inf
@@ -130,12 +145,16 @@ class OccludedPedestrian(Scenario):
         right = np.array([math.sin(h), -math.cos(h)])
         base = lane.position(s)
         van = base + right * (lane.width_m / 2 + 1.3)
-        world.add_prop(float(van[0]), float(van[1]), h, 5.2, 2.1, (0.85, 0.85, 0.8), "static.van")
+        world.add_prop(
+            float(van[0]), float(van[1]), h, 5.2, 2.1, (0.85, 0.85, 0.8), "static.van"
+        )
         fwd = np.array([math.cos(h), math.sin(h)])
         start = base + right * (lane.width_m / 2 + 2.0) + fwd * 3.4
         width = lane.width_m * (2.0 if lane.left_id >= 0 else 1.0) + 2.5
         end = start - right * (width + lane.width_m / 2 + 1.0)
-        self.walker = world.spawn_walker_scripted(np.array([start, end]), self.p("speed_mps", 2.2), math.inf)
+        self.walker = world.spawn_walker_scripted(
+            np.array([start, end]), self.p("speed_mps", 2.2), math.inf
+        )
 
     def trigger(self, world: World) -> None:
         self.walker.start_s = world.t
@@ -163,7 +182,9 @@ class CyclistAfterTurn(Scenario):
         speed = self.p("speed_mps", 4.5)
         eta_ego = max(exit_d + 10.0 - world.progress_m, 1.0) / max(world.ego.v, 3.0)
         delay = max(eta_ego - (span / 2) / speed - 0.5, 0.0)
-        world.spawn_walker_scripted(np.array([start, end]), speed, world.t + delay, kind=ActorKind.BICYCLE)
+        world.spawn_walker_scripted(
+            np.array([start, end]), speed, world.t + delay, kind=ActorKind.BICYCLE
+        )
 
 
 class SlowLeadVehicle(Scenario):
@@ -174,7 +195,9 @@ class SlowLeadVehicle(Scenario):
     def trigger(self, world: World) -> None:
         lane, s = self._lane_spot(world, world.progress_m + self.p("ahead_m", 35.0))
         slot = world.spawn_vehicle(lane, s, v=3.0, flags=FLAG_NO_LANE_CHANGE)
-        world.traffic.speed_override[slot] = world.town.lanes[lane].speed_limit_mps / self.p("slowdown", 3.2)
+        world.traffic.speed_override[slot] = world.town.lanes[
+            lane
+        ].speed_limit_mps / self.p("slowdown", 3.2)
 
 
 class _Obstacle(Scenario):
@@ -205,7 +228,9 @@ class _Obstacle(Scenario):
             if start < 2.0:
                 break
             if world.spot_free(opp_lane, start, 10.0):
-                slot = world.spawn_vehicle(opp_lane, start, v=speed, flags=FLAG_NO_LANE_CHANGE)
+                slot = world.spawn_vehicle(
+                    opp_lane, start, v=speed, flags=FLAG_NO_LANE_CHANGE
+                )
                 world.traffic.speed_override[slot] = speed * 1.6
 
     def _place(self, world: World, d: float) -> None:
@@ -213,12 +238,25 @@ class _Obstacle(Scenario):
         self.lane_id, self.s = lane_id, s
         lane = world.town.lanes[lane_id]
         lateral = -self.offset_m
-        self.slot = world.spawn_vehicle(lane_id, s, flags=FLAG_STATIC | FLAG_HAZARD, mode=VehicleMode.PARKED,
-                                        lateral_m=lateral)
+        self.slot = world.spawn_vehicle(
+            lane_id,
+            s,
+            flags=FLAG_STATIC | FLAG_HAZARD,
+            mode=VehicleMode.PARKED,
+            lateral_m=lateral,
+        )
         if self.kind is ScenarioType.BROKEN_DOWN_VEHICLE:
             h = lane.heading_at(s)
             back = lane.position(max(s - 9.0, 0.0))
-            world.add_prop(float(back[0]), float(back[1]), h, 0.5, 0.5, (1.0, 0.3, 0.0), "static.triangle")
+            world.add_prop(
+                float(back[0]),
+                float(back[1]),
+                h,
+                0.5,
+                0.5,
+                (1.0, 0.3, 0.0),
+                "static.triangle",
+            )
 
 
 class OvertakeOncoming(_Obstacle):
@@ -254,10 +292,20 @@ class ConstructionZone(Scenario):
         lane = world.town.lanes[lane_id]
         h = lane.heading_at(s)
         p = lane.position(s)
-        world.add_prop(float(p[0]), float(p[1]), h + math.pi / 2, lane.width_m * 0.8, 0.4, (1.0, 0.55, 0.0), "static.barrier")
+        world.add_prop(
+            float(p[0]),
+            float(p[1]),
+            h + math.pi / 2,
+            lane.width_m * 0.8,
+            0.4,
+            (1.0, 0.55, 0.0),
+            "static.barrier",
+        )
         for k in np.arange(4.0, length + 0.1, 4.0):
             q = lane.position(min(s + k, lane.length))
-            world.add_prop(float(q[0]), float(q[1]), h, 0.45, 0.45, (1.0, 0.45, 0.0), "static.cone")
+            world.add_prop(
+                float(q[0]), float(q[1]), h, 0.45, 0.45, (1.0, 0.45, 0.0), "static.cone"
+            )
 
 
 class JunctionDeadlock(Scenario):
@@ -272,7 +320,9 @@ class JunctionDeadlock(Scenario):
             self.done = True
             return
         lane_id, s = self._lane_spot(world, exit_d + 3.0)
-        self.slot = world.spawn_vehicle(lane_id, s, flags=FLAG_HAZARD | FLAG_NO_LANE_CHANGE, mode=VehicleMode.PARKED)
+        self.slot = world.spawn_vehicle(
+            lane_id, s, flags=FLAG_HAZARD | FLAG_NO_LANE_CHANGE, mode=VehicleMode.PARKED
+        )
         self.release_at = world.t + self.p("duration_s", 30.0)
 
     def update(self, world: World) -> None:
@@ -293,7 +343,9 @@ class KerbPedestrian(Scenario):
         lane = world.town.lanes[lane_id]
         h = lane.heading_at(s)
         right = np.array([math.sin(h), -math.cos(h)])
-        spot = lane.position(s) + right * (lane.width_m / 2 + self.p("kerb_gap_m", 0.45))
+        spot = lane.position(s) + right * (
+            lane.width_m / 2 + self.p("kerb_gap_m", 0.45)
+        )
         facing = h + math.pi / 2
         far = spot + np.array([math.cos(facing), math.sin(facing)]) * 0.01
         world.spawn_walker_scripted(np.array([spot, far]), 0.0, math.inf)
@@ -320,14 +372,18 @@ class _JunctionTraffic(Scenario):
                 s = lane.length - self.p("first_m", 25.0) - k * gap
                 if s < 2.0 or not world.spot_free(approach, s, 9.0):
                     continue
-                slot = world.spawn_vehicle(approach, s, v=min(lane.speed_limit_mps, 8.0), flags=self.flags)
+                slot = world.spawn_vehicle(
+                    approach, s, v=min(lane.speed_limit_mps, 8.0), flags=self.flags
+                )
                 world.traffic.set_route(slot, [conn])
                 if self.flags & FLAG_RUNS_RED:
                     world.traffic.speed_override[slot] = self.p("speed_mps", 10.0)
 
     flags = FLAG_NO_LANE_CHANGE
 
-    def _conflicting_approaches(self, world: World, want_straight: bool = True) -> list[tuple[int, int]]:
+    def _conflicting_approaches(
+        self, world: World, want_straight: bool = True
+    ) -> list[tuple[int, int]]:
         town = world.town
         my_conn = town.lanes[self.conn]
         junction = town.junctions[my_conn.junction_id]
@@ -383,11 +439,20 @@ class UnprotectedLeft(_JunctionTraffic):
     def _movers(self, world: World) -> list[tuple[int, int]]:
         town = world.town
         my_conn = town.lanes[self.conn]
-        h_in = town.lanes[my_conn.predecessors[0]].heading_at(town.lanes[my_conn.predecessors[0]].length)
+        h_in = town.lanes[my_conn.predecessors[0]].heading_at(
+            town.lanes[my_conn.predecessors[0]].length
+        )
         out = []
         for approach, conn in self._conflicting_approaches(world):
             lane = town.lanes[approach]
-            if abs(((lane.heading_at(lane.length) - h_in - math.pi) + math.pi) % (2 * math.pi) - math.pi) < 0.6:
+            if (
+                abs(
+                    ((lane.heading_at(lane.length) - h_in - math.pi) + math.pi)
+                    % (2 * math.pi)
+                    - math.pi
+                )
+                < 0.6
+            ):
                 out.append((approach, conn))
         return out or self._conflicting_approaches(world)[:1]
 
@@ -413,9 +478,21 @@ class UnsignalisedJunction(_JunctionTraffic):
 SCENARIO_CLASSES: dict[ScenarioType, type[Scenario]] = {
     cls.kind: cls
     for cls in (
-        ControlLoss, LeadVehicleBrake, OccludedPedestrian, CyclistAfterTurn, SlowLeadVehicle,
-        OvertakeOncoming, RedLightRunner, UnprotectedLeft, RightTurnCrossing, UnsignalisedJunction,
-        BrokenDownVehicle, ConstructionZone, DoubleParked, JunctionDeadlock, KerbPedestrian,
+        ControlLoss,
+        LeadVehicleBrake,
+        OccludedPedestrian,
+        CyclistAfterTurn,
+        SlowLeadVehicle,
+        OvertakeOncoming,
+        RedLightRunner,
+        UnprotectedLeft,
+        RightTurnCrossing,
+        UnsignalisedJunction,
+        BrokenDownVehicle,
+        ConstructionZone,
+        DoubleParked,
+        JunctionDeadlock,
+        KerbPedestrian,
     )
 }
 """The class implementing each scenario type."""

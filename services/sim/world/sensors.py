@@ -34,7 +34,7 @@ from schemas.sim import SignalState
 from services.sim.world.graphics import ground_raster
 from services.sim.world.road import Town
 
-__all__ = ["CameraImage", "SensorRig", "SensorSpec", "Scene"]
+__all__ = ["CameraImage", "Scene", "SensorRig", "SensorSpec"]
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,11 @@ class Scene:
     def boxes(corners: np.ndarray, colours: np.ndarray, static: bool) -> Scene:
         """Edges of (N, 4, 2) polygons (each with one colour)."""
         if len(corners) == 0:
-            return Scene(np.zeros((0, 4), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, bool))
+            return Scene(
+                np.zeros((0, 4), np.float32),
+                np.zeros((0, 3), np.float32),
+                np.zeros(0, bool),
+            )
         a = corners
         b = np.roll(corners, -1, axis=1)
         seg = np.concatenate((a, b), axis=-1).reshape(-1, 4).astype(np.float32)
@@ -95,6 +99,12 @@ class Scene:
 
     @staticmethod
     def join(*parts: Scene) -> Scene:
+        if not parts:
+            return Scene(
+                np.zeros((0, 4), np.float32),
+                np.zeros((0, 3), np.float32),
+                np.zeros(0, bool),
+            )
         return Scene(
             np.concatenate([p.segments for p in parts]),
             np.concatenate([p.colours for p in parts]),
@@ -161,19 +171,29 @@ class SensorRig:
         cols = np.arange(spec.bev_px)
         rr, cc = np.meshgrid(rows, cols, indexing="ij")
         # ego frame of each BEV pixel centre: x forward (up), y left
-        self.bev_x = ((spec.bev_ego_row_px - rr - 0.5) * spec.bev_m_per_px).astype(np.float32)
-        self.bev_y = ((spec.bev_ego_col_px - cc - 0.5) * spec.bev_m_per_px).astype(np.float32)
+        self.bev_x = ((spec.bev_ego_row_px - rr - 0.5) * spec.bev_m_per_px).astype(
+            np.float32
+        )
+        self.bev_y = ((spec.bev_ego_col_px - cc - 0.5) * spec.bev_m_per_px).astype(
+            np.float32
+        )
         self.ground_mask = np.hypot(self.bev_x, self.bev_y) <= spec.ground_range_m
         self.history: deque[np.ndarray] = deque(maxlen=spec.history_ticks + 1)
-        self.ray_angles = np.linspace(-math.pi, math.pi, spec.lidar_rays, endpoint=False)
+        self.ray_angles = np.linspace(
+            -math.pi, math.pi, spec.lidar_rays, endpoint=False
+        )
         half = math.radians(spec.camera_fov_deg) / 2
         self.cam_angles = np.linspace(half, -half, spec.camera_px)
         self._bev = np.zeros((3, spec.bev_px, spec.bev_px), np.uint8)
-        poses = [lamp for g in town.signal_groups for lamp in g.lamps] + [s.sign for s in town.stop_signs]
+        poses = [lamp for g in town.signal_groups for lamp in g.lamps] + [
+            s.sign for s in town.stop_signs
+        ]
         self._device_pose = np.array(poses, float).reshape(-1, 3)
         """Lamps and stop signs: x, y, facing yaw."""
         self._device_group = np.array(
-            [g.id for g in town.signal_groups for _ in g.lamps] + [-1] * len(town.stop_signs), dtype=np.int64
+            [g.id for g in town.signal_groups for _ in g.lamps]
+            + [-1] * len(town.stop_signs),
+            dtype=np.int64,
         )
         """Signal group of each device (-1: a stop sign)."""
 
@@ -193,7 +213,9 @@ class SensorRig:
         a = angles[keep]
         return np.column_stack((x + d * np.cos(a), y + d * np.sin(a)))
 
-    def _splat(self, channel: np.ndarray, pts: np.ndarray, x: float, y: float, yaw: float) -> None:
+    def _splat(
+        self, channel: np.ndarray, pts: np.ndarray, x: float, y: float, yaw: float
+    ) -> None:
         spec = self.spec
         channel[:] = 0
         if len(pts) == 0:
@@ -233,20 +255,32 @@ class SensorRig:
         return out.copy()
 
     # -- cameras -------------------------------------------------------------------
-    def cameras(self, x: float, y: float, yaw: float, scene: Scene, signal_states: np.ndarray) -> list[np.ndarray]:
+    def cameras(
+        self, x: float, y: float, yaw: float, scene: Scene, signal_states: np.ndarray
+    ) -> list[np.ndarray]:
         """Front, left and right strips, each (W, 4) float32."""
         spec = self.spec
-        origin = np.array([x + spec.camera_forward_m * math.cos(yaw), y + spec.camera_forward_m * math.sin(yaw)])
+        origin = np.array(
+            [
+                x + spec.camera_forward_m * math.cos(yaw),
+                y + spec.camera_forward_m * math.sin(yaw),
+            ]
+        )
         near = self.near_scene(scene, origin[0], origin[1], spec.camera_range_m)
         mounts = np.radians(np.array(spec.camera_yaws_deg))
         angles = (self.cam_angles[None, :] + (yaw + mounts)[:, None]).reshape(-1)
-        dist, idx, static_depth = cast(origin, angles, near.segments, spec.camera_range_m, near.static)
+        dist, idx, static_depth = cast(
+            origin, angles, near.segments, spec.camera_range_m, near.static
+        )
         assert static_depth is not None
         hit = idx >= 0
-        rgb = np.where(hit[:, None], near.colours[np.maximum(idx, 0)], SKY)
+        rgb = np.broadcast_to(SKY, (len(angles), 3)).copy()
         if hit.any():
+            rgb = np.where(hit[:, None], near.colours[np.maximum(idx, 0)], SKY)
             seg = near.segments[np.maximum(idx, 0)]
-            normal = np.arctan2(seg[:, 3] - seg[:, 1], seg[:, 2] - seg[:, 0]) + math.pi / 2
+            normal = (
+                np.arctan2(seg[:, 3] - seg[:, 1], seg[:, 2] - seg[:, 0]) + math.pi / 2
+            )
             shade = (0.55 + 0.45 * np.abs(np.cos(normal - angles))).astype(np.float32)
             rgb = np.where(hit[:, None], rgb * shade[:, None], rgb)
         w = spec.camera_px
@@ -255,7 +289,13 @@ class SensorRig:
             pixels = np.empty((w, 4), np.float32)
             pixels[:, :3] = rgb[k * w : (k + 1) * w]
             pixels[:, 3] = dist[k * w : (k + 1) * w]
-            self._overlay_devices(pixels, origin, yaw + float(mount), static_depth[k * w : (k + 1) * w], signal_states)
+            self._overlay_devices(
+                pixels,
+                origin,
+                yaw + float(mount),
+                static_depth[k * w : (k + 1) * w],
+                signal_states,
+            )
             strips.append(pixels)
         return strips
 
@@ -269,11 +309,21 @@ class SensorRig:
         hi_x = np.maximum(seg[:, 0], seg[:, 2])
         lo_y = np.minimum(seg[:, 1], seg[:, 3])
         hi_y = np.maximum(seg[:, 1], seg[:, 3])
-        near = (hi_x > x - radius) & (lo_x < x + radius) & (hi_y > y - radius) & (lo_y < y + radius)
+        near = (
+            (hi_x > x - radius)
+            & (lo_x < x + radius)
+            & (hi_y > y - radius)
+            & (lo_y < y + radius)
+        )
         return Scene(seg[near], scene.colours[near], scene.static[near])
 
     def _overlay_devices(
-        self, pixels: np.ndarray, origin: np.ndarray, axis: float, static_depth: np.ndarray, signal_states: np.ndarray
+        self,
+        pixels: np.ndarray,
+        origin: np.ndarray,
+        axis: float,
+        static_depth: np.ndarray,
+        signal_states: np.ndarray,
     ) -> None:
         if len(self._device_pose) == 0:
             return
@@ -283,8 +333,15 @@ class SensorRig:
         dist = np.hypot(rel[:, 0], rel[:, 1])
         bearing = np.arctan2(rel[:, 1], rel[:, 0])
         off_axis = (bearing - axis + math.pi) % (2 * math.pi) - math.pi
-        facing = (self._device_pose[:, 2] - bearing + 2 * math.pi) % (2 * math.pi) - math.pi
-        seen = (dist < LAMP_RANGE_M) & (dist > 1.0) & (np.abs(off_axis) <= half) & (np.abs(facing) <= LAMP_VIEW_RAD)
+        facing = (self._device_pose[:, 2] - bearing + 2 * math.pi) % (
+            2 * math.pi
+        ) - math.pi
+        seen = (
+            (dist < LAMP_RANGE_M)
+            & (dist > 1.0)
+            & (np.abs(off_axis) <= half)
+            & (np.abs(facing) <= LAMP_VIEW_RAD)
+        )
         for k in np.flatnonzero(seen):
             group = self._device_group[k]
             if group >= 0:
@@ -293,13 +350,15 @@ class SensorRig:
             else:
                 pattern = [STOP_RED, STOP_WHITE, STOP_RED]
             d = float(dist[k])
-            col = int(round((half - float(off_axis[k])) / (2 * half) * (w - 1)))
-            width = max(len(pattern), int(round(math.atan2(0.8, d) / (2 * half) * w)))
+            col = round((half - float(off_axis[k])) / (2 * half) * (w - 1))
+            width = max(len(pattern), round(math.atan2(0.8, d) / (2 * half) * w))
             start = col - width // 2
             for j in range(width):
                 c = start + j
                 if 0 <= c < w and d < static_depth[c]:
-                    pixels[c, :3] = pattern[min(j * len(pattern) // width, len(pattern) - 1)]
+                    pixels[c, :3] = pattern[
+                        min(j * len(pattern) // width, len(pattern) - 1)
+                    ]
                     pixels[c, 3] = d
 
     # -- proprioception ------------------------------------------------------------
@@ -308,5 +367,9 @@ class SensorRig:
         return (
             float(x + self.rng.normal(0.0, spec.gnss_noise_m)),
             float(y + self.rng.normal(0.0, spec.gnss_noise_m)),
-            float((yaw + self.rng.normal(0.0, spec.compass_noise_rad) + math.pi) % (2 * math.pi) - math.pi),
+            float(
+                (yaw + self.rng.normal(0.0, spec.compass_noise_rad) + math.pi)
+                % (2 * math.pi)
+                - math.pi
+            ),
         )

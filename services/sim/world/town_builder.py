@@ -205,19 +205,34 @@ class _Builder:
         for i, rs in enumerate(self.spec.roads):
             for node in (rs.a, rs.b):
                 if node not in self.nodes:
-                    raise ValueError(f"{self.spec.name}: road {rs.a}-{rs.b} names unknown node {node}")
-            control = np.vstack((self.pos[rs.a], *[np.array(p, float) for p in rs.shape], self.pos[rs.b]))
+                    raise ValueError(
+                        f"{self.spec.name}: road {rs.a}-{rs.b} "
+                        f"names unknown node {node}"
+                    )
+            control = np.vstack(
+                (
+                    self.pos[rs.a],
+                    *[np.array(p, float) for p in rs.shape],
+                    self.pos[rs.b],
+                )
+            )
             full = catmull_rom(control, 1.0)
             park = PARKING_M if rs.parking else 0.0
             g = _RoadGeom(
                 rs,
                 i,
                 full,
-                hw_right=rs.median_m / 2 + rs.lanes_fwd * rs.lane_width_m + (park if rs.lanes_fwd else 0),
-                hw_left=rs.median_m / 2 + rs.lanes_bwd * rs.lane_width_m + (park if rs.lanes_bwd else 0),
+                hw_right=rs.median_m / 2
+                + rs.lanes_fwd * rs.lane_width_m
+                + (park if rs.lanes_fwd else 0),
+                hw_left=rs.median_m / 2
+                + rs.lanes_bwd * rs.lane_width_m
+                + (park if rs.lanes_bwd else 0),
             )
             if rs.lanes_fwd == 0 or rs.lanes_bwd == 0:  # one-way lanes sit centred
-                g.hw_right = g.hw_left = (rs.lanes_fwd + rs.lanes_bwd) * rs.lane_width_m / 2 + park
+                g.hw_right = g.hw_left = (
+                    rs.lanes_fwd + rs.lanes_bwd
+                ) * rs.lane_width_m / 2 + park
             self.geoms.append(g)
             self.incident[rs.a].append(g)
             self.incident[rs.b].append(g)
@@ -258,14 +273,23 @@ class _Builder:
             fwd, bwd = [], []
             park = PARKING_M if rs.parking else 0.0
             one_way = rs.lanes_fwd == 0 or rs.lanes_bwd == 0
-            for direction, count, out in ((1, rs.lanes_fwd, fwd), (-1, rs.lanes_bwd, bwd)):
+            for direction, count, out in (
+                (1, rs.lanes_fwd, fwd),
+                (-1, rs.lanes_bwd, bwd),
+            ):
                 base = g.centre if direction == 1 else g.centre[::-1]
                 for k in range(count):
                     if one_way:
                         offset = -((count - 1) / 2 - k) * rs.lane_width_m
                     else:
-                        offset = -(rs.median_m / 2 + (count - k - 0.5) * rs.lane_width_m)
-                    pts = offset_polyline(base, offset) if abs(offset) > 1e-9 else base.copy()
+                        offset = -(
+                            rs.median_m / 2 + (count - k - 0.5) * rs.lane_width_m
+                        )
+                    pts = (
+                        offset_polyline(base, offset)
+                        if abs(offset) > 1e-9
+                        else base.copy()
+                    )
                     lane = Lane(
                         id=len(self.lanes),
                         road_id=g.id,
@@ -278,15 +302,30 @@ class _Builder:
                     )
                     self.lanes.append(lane)
                     out.append(lane.id)
-            self._link_neighbours(fwd, bwd, rs.centre_marking, rs.parking or rs.kind != "urban")
+            self._link_neighbours(
+                fwd, bwd, rs.centre_marking, rs.parking or rs.kind != "urban"
+            )
             half = max(g.hw_left, g.hw_right)
             self.roads.append(
-                Road(g.id, rs.a, rs.b, Polyline(g.centre), fwd, bwd, rs.kind, half, rs.sidewalk, rs.parking)
+                Road(
+                    g.id,
+                    rs.a,
+                    rs.b,
+                    Polyline(g.centre),
+                    fwd,
+                    bwd,
+                    rs.kind,
+                    half,
+                    rs.sidewalk,
+                    rs.parking,
+                )
             )
             if rs.parking:
                 self._parking_spots(g, park)
 
-    def _link_neighbours(self, fwd: list[int], bwd: list[int], centre: LaneMarking, soft_edge: bool) -> None:
+    def _link_neighbours(
+        self, fwd: list[int], bwd: list[int], centre: LaneMarking, soft_edge: bool
+    ) -> None:
         edge = LaneMarking.SOLID if soft_edge else LaneMarking.KERB
         for group, other in ((fwd, bwd), (bwd, fwd)):
             for k, lid in enumerate(group):
@@ -361,11 +400,16 @@ class _Builder:
             for angle, out_road, out_lanes, out_to in options:
                 if (in_from, out_to) in spec.lane_maps:
                     pairs = list(spec.lane_maps[(in_from, out_to)])  # () forbids it
-                    turn = TurnKind.STRAIGHT if abs(angle) < math.radians(40) else (
-                        TurnKind.LEFT if angle > 0 else TurnKind.RIGHT)
+                    turn = (
+                        TurnKind.STRAIGHT
+                        if abs(angle) < math.radians(40)
+                        else (TurnKind.LEFT if angle > 0 else TurnKind.RIGHT)
+                    )
                 else:
                     n, m = len(in_lanes), len(out_lanes)
-                    if (angle, out_road) == (straight[0], straight[1]) and abs(angle) < math.radians(40):
+                    if (angle, out_road) == (straight[0], straight[1]) and abs(
+                        angle
+                    ) < math.radians(40):
                         turn = TurnKind.STRAIGHT
                         pairs = [(k, min(k, m - 1)) for k in range(n)]
                     elif angle < 0:
@@ -377,7 +421,11 @@ class _Builder:
                     if len(options) == 1:
                         pairs = [(k, min(k, m - 1)) for k in range(n)]
                 for i_in, i_out in pairs:
-                    connectors.append(self._connector(jid, in_lanes[i_in], out_lanes[i_out], turn, node))
+                    connectors.append(
+                        self._connector(
+                            jid, in_lanes[i_in], out_lanes[i_out], turn, node
+                        )
+                    )
         pts = [self.lanes[c].centre.points for c in connectors]
         corners = []
         for g in roads:
@@ -388,9 +436,25 @@ class _Builder:
             n = np.array([-math.sin(h), math.cos(h)])
             half = max(g.hw_left, g.hw_right)
             corners += [p + n * half, p - n * half]
-        hull = _convex_hull(np.vstack([*pts, np.array(corners)])) if pts else np.array(corners)
-        major = tuple(g.id for g in roads if (g.spec.b if g.spec.a == node else g.spec.a) in spec.major)
-        junction = Junction(jid, node, spec.control, self.pos[node].copy(), hull, connectors, major_roads=major)
+        hull = (
+            _convex_hull(np.vstack([*pts, np.array(corners)]))
+            if pts
+            else np.array(corners)
+        )
+        major = tuple(
+            g.id
+            for g in roads
+            if (g.spec.b if g.spec.a == node else g.spec.a) in spec.major
+        )
+        junction = Junction(
+            jid,
+            node,
+            spec.control,
+            self.pos[node].copy(),
+            hull,
+            connectors,
+            major_roads=major,
+        )
         junction.conflicts = self._conflicts(connectors)
         self.junctions.append(junction)
         self.junction_of_node[node] = jid
@@ -442,7 +506,14 @@ class _Builder:
                     continue
                 ia, ib = np.nonzero(close)
                 out.append(
-                    Conflict(a, b, float(sa[ia.min()]), float(sa[ia.max()]), float(sb[ib.min()]), float(sb[ib.max()]))
+                    Conflict(
+                        a,
+                        b,
+                        float(sa[ia.min()]),
+                        float(sa[ia.max()]),
+                        float(sb[ib.min()]),
+                        float(sb[ib.max()]),
+                    )
                 )
         return out
 
@@ -459,7 +530,9 @@ class _Builder:
                     end = self.lanes[inc[0]]
                     approaches.append((road, inc, end.heading_at(end.length)))
             has_crosswalk = junction.control in (
-                JunctionControl.SIGNAL, JunctionControl.ALL_WAY_STOP, JunctionControl.MINOR_STOP
+                JunctionControl.SIGNAL,
+                JunctionControl.ALL_WAY_STOP,
+                JunctionControl.MINOR_STOP,
             )
             for road, inc, _ in approaches:
                 for lid in inc:
@@ -468,9 +541,15 @@ class _Builder:
                     lane.stop_s_m = max(lane.length - back, 0.0)
             if junction.control is JunctionControl.SIGNAL:
                 self._signals(junction, approaches, green_lo, green_hi)
-            elif junction.control in (JunctionControl.ALL_WAY_STOP, JunctionControl.MINOR_STOP):
+            elif junction.control in (
+                JunctionControl.ALL_WAY_STOP,
+                JunctionControl.MINOR_STOP,
+            ):
                 for road, inc, _ in approaches:
-                    if junction.control is JunctionControl.MINOR_STOP and road.id in junction.major_roads:
+                    if (
+                        junction.control is JunctionControl.MINOR_STOP
+                        and road.id in junction.major_roads
+                    ):
                         continue
                     for lid in inc:
                         self._stop_sign(junction, lid)
@@ -479,7 +558,9 @@ class _Builder:
                     if road.sidewalk:
                         self._crosswalk(road, node)
 
-    def _signals(self, junction: Junction, approaches: list, green_lo: float, green_hi: float) -> None:
+    def _signals(
+        self, junction: Junction, approaches: list, green_lo: float, green_hi: float
+    ) -> None:
         phases: list[list[int]] = []
         used: set[int] = set()
         for i, (_, _, hi) in enumerate(approaches):
@@ -488,7 +569,9 @@ class _Builder:
             phase = [i]
             used.add(i)
             for j, (_, _, hj) in enumerate(approaches):
-                if j not in used and abs(float(wrap_angle(hi - hj - math.pi))) < math.radians(35):
+                if j not in used and abs(
+                    float(wrap_angle(hi - hj - math.pi))
+                ) < math.radians(35):
                     phase.append(j)
                     used.add(j)
             phases.append(phase)
@@ -498,7 +581,7 @@ class _Builder:
         start = offset
         for phase, green in zip(phases, greens, strict=True):
             for i in phase:
-                road, inc, heading = approaches[i]
+                _, inc, heading = approaches[i]
                 lines, lamps = [], []
                 for lid in inc:
                     lines.append(self._stop_line(lid))
@@ -547,7 +630,16 @@ class _Builder:
         back = p - fwd * 4.0
         half = n_right * lane.width_m / 2
         trigger = np.array([back - half, p - half, p + half, back + half])
-        self.stops.append(StopSign(len(self.stops), lid, junction.id, line, np.array([*sign, h + math.pi]), trigger))
+        self.stops.append(
+            StopSign(
+                len(self.stops),
+                lid,
+                junction.id,
+                line,
+                np.array([*sign, h + math.pi]),
+                trigger,
+            )
+        )
 
     def _crosswalk(self, road: Road, node: str) -> None:
         pts = road.centre.points
@@ -559,9 +651,22 @@ class _Builder:
         fwd = np.array([math.cos(h), math.sin(h)])
         n = np.array([-math.sin(h), math.cos(h)])
         half = road.half_width_m
-        poly = np.array([c - fwd * 1.5 + n * half, c - fwd * 1.5 - n * half, c + fwd * 1.5 - n * half, c + fwd * 1.5 + n * half])
-        ends = np.array([c + n * (half + SIDEWALK_M / 2), c - n * (half + SIDEWALK_M / 2)])
-        self.crosswalks.append(Crosswalk(len(self.crosswalks), road.id, poly, ends, road.forward + road.backward))
+        poly = np.array(
+            [
+                c - fwd * 1.5 + n * half,
+                c - fwd * 1.5 - n * half,
+                c + fwd * 1.5 - n * half,
+                c + fwd * 1.5 + n * half,
+            ]
+        )
+        ends = np.array(
+            [c + n * (half + SIDEWALK_M / 2), c - n * (half + SIDEWALK_M / 2)]
+        )
+        self.crosswalks.append(
+            Crosswalk(
+                len(self.crosswalks), road.id, poly, ends, road.forward + road.backward
+            )
+        )
 
     # -- surroundings ------------------------------------------------------------
     def make_sidewalks(self) -> None:
@@ -575,7 +680,9 @@ class _Builder:
                 inner = offset_polyline(g.centre, side * hw)
                 outer = offset_polyline(g.centre, side * (hw + SIDEWALK_M))
                 self.sidewalks.append(np.vstack((inner, outer[::-1])))
-                self.walk.append(offset_polyline(g.centre, side * (hw + SIDEWALK_M / 2)))
+                self.walk.append(
+                    offset_polyline(g.centre, side * (hw + SIDEWALK_M / 2))
+                )
         for junction in self.junctions:
             self._corner_paths(junction)
         for cw in self.crosswalks:
@@ -598,7 +705,7 @@ class _Builder:
                 out_side = side if at_start else -side
                 ends.append((angle, out_side, p))
         ends.sort(key=lambda e: e[0])
-        for i, (angle, side, p) in enumerate(ends):
+        for angle, side, p in ends:
             if side != -1:
                 continue
             # looking out along this road, its right kerb meets the left kerb
@@ -631,7 +738,9 @@ class _Builder:
             assert g.centre is not None
             line = Polyline(g.centre)
             for side in (1, -1):
-                hw = (g.hw_left if side == 1 else g.hw_right) + (SIDEWALK_M if rs.sidewalk else 1.5)
+                hw = (g.hw_left if side == 1 else g.hw_right) + (
+                    SIDEWALK_M if rs.sidewalk else 1.5
+                )
                 s = float(self.rng.uniform(2.0, 10.0))
                 while s < line.length - 6.0:
                     width = float(self.rng.uniform(12.0, 30.0))
@@ -646,16 +755,28 @@ class _Builder:
                         near = c + n * (hw + setback)
                         far = near + n * depth
                         w = min(width, 2 * (line.length - mid)) / 2
-                        poly = np.array([near - fwd * w, near + fwd * w, far + fwd * w, far - fwd * w])
+                        poly = np.array(
+                            [
+                                near - fwd * w,
+                                near + fwd * w,
+                                far + fwd * w,
+                                far - fwd * w,
+                            ]
+                        )
                         if self._building_fits(poly, placed):
-                            if np.cross(poly[1] - poly[0], poly[2] - poly[1]) < 0:
+                            e1, e2 = poly[1] - poly[0], poly[2] - poly[1]
+                            if e1[0] * e2[1] - e1[1] * e2[0] < 0:
                                 poly = poly[::-1]
                             placed.append(poly)
                     s += width + float(self.rng.uniform(3.0, 9.0))
         self.buildings = placed
 
     def _building_fits(self, poly: np.ndarray, placed: list[np.ndarray]) -> bool:
-        samples = [poly[i] * (1 - t) + poly[(i + 1) % 4] * t for i in range(4) for t in (0.0, 0.25, 0.5, 0.75)]
+        samples = [
+            poly[i] * (1 - t) + poly[(i + 1) % 4] * t
+            for i in range(4)
+            for t in (0.0, 0.25, 0.5, 0.75)
+        ]
         samples.append(poly.mean(axis=0))
         pts = np.array(samples)
         for p in pts:
@@ -665,17 +786,25 @@ class _Builder:
                 clearance = lane.width_m / 2 + 1.0
                 if road_id >= 0:
                     g = self.geoms[road_id]
-                    clearance += (PARKING_M if g.spec.parking else 0.0) + (SIDEWALK_M if g.spec.sidewalk else 0.5)
+                    clearance += (PARKING_M if g.spec.parking else 0.0) + (
+                        SIDEWALK_M if g.spec.sidewalk else 0.5
+                    )
                 if dist < clearance:
                     return False
         for junction in self.junctions:
-            if np.linalg.norm(poly.mean(axis=0) - junction.centre) < 60 and point_in_polygon(pts, junction.polygon).any():
+            if (
+                np.linalg.norm(poly.mean(axis=0) - junction.centre) < 60
+                and point_in_polygon(pts, junction.polygon).any()
+            ):
                 return False
         centre = poly.mean(axis=0)
         for other in placed:
             if np.linalg.norm(other.mean(axis=0) - centre) > 45:
                 continue
-            if point_in_polygon(pts, other).any() or point_in_polygon(other, poly).any():
+            if (
+                point_in_polygon(pts, other).any()
+                or point_in_polygon(other, poly).any()
+            ):
                 return False
         return True
 

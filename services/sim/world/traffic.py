@@ -24,11 +24,24 @@ import numpy as np
 from schemas.sim import ActorKind, JunctionControl, SignalState, TurnKind
 from services.sim.world.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
 from services.sim.world.geometry import wrap_angle
-from services.sim.world.kinematics import bicycle_step, idm_accel, pure_pursuit_steer, time_to_cover
+from services.sim.world.kinematics import (
+    bicycle_step,
+    idm_accel,
+    pure_pursuit_steer,
+    time_to_cover,
+)
 from services.sim.world.lanes import LaneTable
 from services.sim.world.road import Town
 
-__all__ = ["Occupant", "Traffic", "VehicleMode", "FLAG_HAZARD", "FLAG_RUNS_RED", "FLAG_STATIC", "FLAG_GRANTED"]
+__all__ = [
+    "FLAG_GRANTED",
+    "FLAG_HAZARD",
+    "FLAG_RUNS_RED",
+    "FLAG_STATIC",
+    "Occupant",
+    "Traffic",
+    "VehicleMode",
+]
 
 FLAG_STATIC = 1
 """Parked, broken down or otherwise not going to move."""
@@ -43,7 +56,7 @@ FLAG_NO_LANE_CHANGE = 16
 PATH_DEPTH = 5
 """Upcoming lanes kept per vehicle."""
 APPROACH_MARGIN_M = 12.0
-"""Distance before the stop line (beyond braking distance) at which a car asks to enter."""
+"""Distance before the stop line (beyond braking) at which a car asks to enter."""
 WINDOW_MARGIN_S = 1.5
 """Separation kept between two cars' passages through one conflict zone."""
 PRIORITY_HORIZON_S = 6.0
@@ -54,7 +67,7 @@ STUCK_RESPAWN_S = 40.0
 """A background car standing still this long (not at a signal) is respawned."""
 JUNCTION_STUCK_RESPAWN_S = 20.0
 LANE_CHANGE_AFTER_JUNCTION_M = 25.0
-"""No lane change closer than this to the start of a lane (cars leaving the junction)."""
+"""No lane change this close to the start of a lane (cars leave the junction)."""
 STATIC_WAIT_RESPAWN_S = 6.0
 """A background car standing this long behind a static obstacle leaves."""
 
@@ -141,7 +154,7 @@ class Traffic:
         self.denial: dict[int, str] = {}
         """Why each car was last refused entry to a junction (diagnostics)."""
         self.lateral = np.zeros(n)
-        """Offset of each car from its lane centre, left positive [m] (large mid lane change)."""
+        """Offset of each car from its lane centre, left positive [m]."""
         self.static_wait_s = np.zeros(n)
         self.respawns = 0
         self._tick = 0
@@ -181,7 +194,9 @@ class Traffic:
         self.lane[i] = lane
         self.s[i] = s
         if pose is None:
-            p, h = self.table.pose_offset(np.array([lane]), np.array([s]), np.array([lateral_m]))
+            p, h = self.table.pose_offset(
+                np.array([lane]), np.array([s]), np.array([lateral_m])
+            )
             self.x[i], self.y[i], self.yaw[i] = p[0, 0], p[0, 1], h[0]
         else:
             self.x[i], self.y[i], self.yaw[i] = pose
@@ -211,8 +226,16 @@ class Traffic:
         # muted body colours, never the saturated lamp colours
         base = self.rng.choice(
             np.array(
-                [[0.15, 0.15, 0.17], [0.8, 0.8, 0.82], [0.45, 0.47, 0.5], [0.2, 0.25, 0.45],
-                 [0.5, 0.35, 0.25], [0.25, 0.4, 0.35], [0.6, 0.6, 0.4], [0.35, 0.2, 0.4]]
+                [
+                    [0.15, 0.15, 0.17],
+                    [0.8, 0.8, 0.82],
+                    [0.45, 0.47, 0.5],
+                    [0.2, 0.25, 0.45],
+                    [0.5, 0.35, 0.25],
+                    [0.25, 0.4, 0.35],
+                    [0.6, 0.6, 0.4],
+                    [0.35, 0.2, 0.4],
+                ]
             )
         )
         return np.clip(base + self.rng.normal(0, 0.03, 3), 0, 1).astype(np.float32)
@@ -233,7 +256,11 @@ class Traffic:
         if lane in self.blocked_lanes:
             return False
         succ = self.town.lanes[lane].successors
-        return not (self.town.lanes[lane].is_connector and succ and succ[0] in self.blocked_lanes)
+        return not (
+            self.town.lanes[lane].is_connector
+            and succ
+            and succ[0] in self.blocked_lanes
+        )
 
     def _extend_path(self, i: int) -> None:
         path = [int(p) for p in self.path[i] if p >= 0]
@@ -267,7 +294,9 @@ class Traffic:
         s_on = np.minimum(s_on, self.table.length[lane])
         return lane, s_on
 
-    def predicted(self, drive: np.ndarray, horizons_s: tuple[float, ...] = (1.0, 2.0)) -> Footprints:
+    def predicted(
+        self, drive: np.ndarray, horizons_s: tuple[float, ...] = (1.0, 2.0)
+    ) -> Footprints:
         """Where moving cars in or near a junction will be after ``horizons_s``.
 
         Elsewhere cars follow each other in lanes, which the present
@@ -276,7 +305,9 @@ class Traffic:
         lane = self.lane[drive]
         nxt = self.path[drive, 0]
         near_junction = self.table.is_connector[lane] | (
-            self.table.is_connector[np.maximum(nxt, 0)] & (nxt >= 0) & (self.table.length[lane] - self.s[drive] < 35.0)
+            self.table.is_connector[np.maximum(nxt, 0)]
+            & (nxt >= 0)
+            & (self.table.length[lane] - self.s[drive] < 35.0)
         )
         moving = drive[(self.v[drive] > 1.0) & near_junction]
         if len(moving) == 0:
@@ -285,9 +316,21 @@ class Traffic:
         lane, s = self.along(moving, self.v[moving][:, None] * h[None, :])  # (m, H)
         p, yaw = self.table.pose(lane.reshape(-1), s.reshape(-1))
         rep = lambda a: np.repeat(a, len(h))  # noqa: E731 - row-major (vehicle, horizon)
-        f = footprints(rep(self.aid[moving]), p[:, 0], p[:, 1], yaw, rep(self.v[moving]),
-                       rep(self.length[moving]), rep(self.width[moving]))
-        per = np.maximum(1, np.ceil(rep(self.length[moving]) / np.maximum(rep(self.width[moving]), 0.1))).astype(int)
+        f = footprints(
+            rep(self.aid[moving]),
+            p[:, 0],
+            p[:, 1],
+            yaw,
+            rep(self.v[moving]),
+            rep(self.length[moving]),
+            rep(self.width[moving]),
+        )
+        per = np.maximum(
+            1,
+            np.ceil(
+                rep(self.length[moving]) / np.maximum(rep(self.width[moving]), 0.1)
+            ),
+        ).astype(int)
         f.time_s = np.repeat(np.tile(h, len(moving)), per)
         return f
 
@@ -297,7 +340,12 @@ class Traffic:
         return False
 
     def _may_enter(
-        self, i: int, conn_id: int, stop_dist: float, t: float, occupancy: dict[int, list[Occupant]],
+        self,
+        i: int,
+        conn_id: int,
+        stop_dist: float,
+        t: float,
+        occupancy: dict[int, list[Occupant]],
         signal_states: np.ndarray,
     ) -> bool:
         town = self.town
@@ -315,9 +363,10 @@ class Traffic:
                 return self._deny(i, "red light")
             if state == SignalState.YELLOW and stop_dist > max(2.0, v * 1.0):
                 return self._deny(i, "yellow light")
-        if lane_id in town.stop_of_lane:
-            if math.isnan(self.stopped_at[i]) or t - self.stopped_at[i] < STOP_SIGN_WAIT_S:
-                return self._deny(i, "stop sign")
+        if lane_id in town.stop_of_lane and (
+            math.isnan(self.stopped_at[i]) or t - self.stopped_at[i] < STOP_SIGN_WAIT_S
+        ):
+            return self._deny(i, "stop sign")
         # room at the exit and no queue inside
         exit_lane = conn.successors[0]
         for occ in occupancy.get(exit_lane, ()):
@@ -327,10 +376,15 @@ class Traffic:
             if occ.v < 1.0:
                 return self._deny(i, f"queue in the junction ({occ.key})")
         my_road = town.lanes[lane_id].road_id
-        minor = junction.control in (JunctionControl.MINOR_STOP, JunctionControl.PRIORITY, JunctionControl.MERGE) and (
-            bool(junction.major_roads) and my_road not in junction.major_roads
+        minor = junction.control in (
+            JunctionControl.MINOR_STOP,
+            JunctionControl.PRIORITY,
+            JunctionControl.MERGE,
+        ) and (bool(junction.major_roads) and my_road not in junction.major_roads)
+        to_conn = stop_dist + (
+            town.lanes[lane_id].length
+            - (town.lanes[lane_id].stop_s_m or town.lanes[lane_id].length)
         )
-        to_conn = stop_dist + (town.lanes[lane_id].length - (town.lanes[lane_id].stop_s_m or town.lanes[lane_id].length))
         v_conn = min(conn.curve_speed_mps, conn.speed_limit_mps) * 0.9
         half = float(self.length[i]) / 2
         for conflict in junction.conflicts_of(conn_id):
@@ -346,7 +400,9 @@ class Traffic:
                     continue  # already past the zone
                 if occ.s + occ.length / 2 > b0 - 1.0:
                     return self._deny(i, f"{occ.key} inside conflict zone on {other}")
-                v_other = min(town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps)
+                v_other = min(
+                    town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps
+                )
                 t_other = time_to_cover(b0 - occ.s - occ.length / 2, occ.v, v_other)
                 if t_other < t_out + WINDOW_MARGIN_S:
                     return self._deny(i, f"{occ.key} about to cross on {other}")
@@ -358,24 +414,43 @@ class Traffic:
                         continue
                     if occ.key >= 0:
                         granted = bool(self.flags[occ.key] & FLAG_GRANTED)
-                        priority = granted or self._has_priority(occ.key, i, junction, other, conn, signal_states, minor)
+                        priority = granted or self._has_priority(
+                            occ.key, i, junction, other, conn, signal_states, minor
+                        )
                     else:
                         priority = occ.priority
                     if not priority:
                         continue
                     # cars pull away from a standstill: time them accelerating
                     remaining = town.lanes[pred].length - occ.s - occ.length / 2
-                    v_other = min(town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps)
+                    v_other = min(
+                        town.lanes[other].curve_speed_mps,
+                        town.lanes[other].speed_limit_mps,
+                    )
                     t_other_in = time_to_cover(remaining + b0, occ.v, v_other)
-                    t_other_out = time_to_cover(remaining + b1 + occ.length, occ.v, v_other)
-                    if t_other_in > PRIORITY_HORIZON_S and not (occ.key >= 0 and self.flags[occ.key] & FLAG_GRANTED):
+                    t_other_out = time_to_cover(
+                        remaining + b1 + occ.length, occ.v, v_other
+                    )
+                    if t_other_in > PRIORITY_HORIZON_S and not (
+                        occ.key >= 0 and self.flags[occ.key] & FLAG_GRANTED
+                    ):
                         continue
-                    if t_other_in < t_out + WINDOW_MARGIN_S and t_in < t_other_out + WINDOW_MARGIN_S:
+                    if (
+                        t_other_in < t_out + WINDOW_MARGIN_S
+                        and t_in < t_other_out + WINDOW_MARGIN_S
+                    ):
                         return self._deny(i, f"{occ.key} has right of way on {other}")
         return True
 
     def _has_priority(
-        self, j: int, i: int, junction, other_conn: int, my_conn, signal_states: np.ndarray, i_minor: bool
+        self,
+        j: int,
+        i: int,
+        junction,
+        other_conn: int,
+        my_conn,
+        signal_states: np.ndarray,
+        i_minor: bool,
     ) -> bool:
         """Whether car j (approaching ``other_conn``) goes before car i."""
         town = self.town
@@ -386,11 +461,14 @@ class Traffic:
             if group is None or signal_states[group] == SignalState.RED:
                 return False
             if signal_states[group] == SignalState.YELLOW:
-                # on yellow only a car too close to stop still comes (left turners clear then)
+                # on yellow only a car too close to stop still comes (left turns clear)
                 remaining = self.table.stop_s[j_lane] - self.s[j] - self.length[j] / 2
                 if remaining > self.v[j] ** 2 / (2 * 4.0) + 1.0:
                     return False
-            return my_conn.turn is TurnKind.LEFT and town.lanes[other_conn].turn is not TurnKind.LEFT
+            return (
+                my_conn.turn is TurnKind.LEFT
+                and town.lanes[other_conn].turn is not TurnKind.LEFT
+            )
         if control is JunctionControl.ALL_WAY_STOP:
             tj, ti = self.stopped_at[j], self.stopped_at[i]
             return not math.isnan(tj) and (math.isnan(ti) or tj < ti)
@@ -419,8 +497,15 @@ class Traffic:
         half_w = self.width[drive] / 2 + 0.25
         feet = Footprints.join(feet, self.predicted(drive))
         hits = path_hits(
-            np.column_stack((self.x[drive], self.y[drive])), self.yaw[drive], self.aid[drive],
-            pts, heads, half_w, feet, q, speed=self.v[drive],
+            np.column_stack((self.x[drive], self.y[drive])),
+            self.yaw[drive],
+            self.aid[drive],
+            pts,
+            heads,
+            half_w,
+            feet,
+            q,
+            speed=self.v[drive],
         )
         gap = hits.q_m - self.length[drive] / 2
         lead_v = np.maximum(hits.speed_along_mps, 0.0)
@@ -428,7 +513,10 @@ class Traffic:
         # speed target: lane limit, curves ahead, overrides
         caps = self.table.speed_cap[lanes_k] * self.v_factor[drive][:, None]
         reach = np.sqrt(caps**2 + 2.0 * 2.0 * np.maximum(q[None, :] - 4.0, 0.0))
-        v0 = np.minimum(reach.min(axis=1), self.table.speed_cap[self.lane[drive]] * self.v_factor[drive])
+        v0 = np.minimum(
+            reach.min(axis=1),
+            self.table.speed_cap[self.lane[drive]] * self.v_factor[drive],
+        )
         override = ~np.isnan(self.speed_override[drive])
         v0 = np.where(override, np.minimum(v0, self.speed_override[drive]), v0)
         # junction entries
@@ -438,27 +526,57 @@ class Traffic:
         nxt = self.path[drive, 0]
         approaching = ~self.table.is_connector[self.lane[drive]] & (nxt >= 0)
         approaching &= self.table.is_connector[np.maximum(nxt, 0)]
-        remaining = self.table.stop_s[self.lane[drive]] - self.s[drive] - self.length[drive] / 2
+        remaining = (
+            self.table.stop_s[self.lane[drive]] - self.s[drive] - self.length[drive] / 2
+        )
         approaching &= remaining < v * v / (2 * 2.5) + APPROACH_MARGIN_M + 1.0
         # a car queued behind another that stops before the line has nothing to ask yet
         approaching &= gap > remaining - 1.0
         self.flags[drive[~approaching]] &= ~FLAG_GRANTED
-        stop_gap = self._junction_gates(drive, approaching, remaining, v, t, occupancy, signal_states)
+        stop_gap = self._junction_gates(
+            drive, approaching, remaining, v, t, occupancy, signal_states
+        )
         use_stop = stop_gap < gap
         gap = np.where(use_stop, stop_gap, gap)
         lead_v = np.where(use_stop, 0.0, lead_v)
         v = self.v[drive]
-        acc = idm_accel(v, v0, gap, v - lead_v, self.a_max[drive], self.b_comf[drive], self.headway[drive],
-                        np.where(use_stop, 0.3, self.jam[drive]))
+        acc = idm_accel(
+            v,
+            v0,
+            gap,
+            v - lead_v,
+            self.a_max[drive],
+            self.b_comf[drive],
+            self.headway[drive],
+            np.where(use_stop, 0.3, self.jam[drive]),
+        )
         forced = ~np.isnan(self.accel_override[drive])
         acc = np.where(forced, self.accel_override[drive], acc)
         self.accel[drive] = acc
         # steering: pure pursuit on the path (plus a lateral offset)
         ld = np.clip(3.0 + 0.5 * v, 4.0, 12.0)
         la_lane, la_s = self.along(drive, ld[:, None])
-        target, _ = self.table.pose_offset(la_lane[:, 0], la_s[:, 0], self.lane_offset[drive])
-        steer = pure_pursuit_steer(self.x[drive], self.y[drive], self.yaw[drive], target, self.wheelbase[drive], 0.6)
-        x, y, yaw, v_new = bicycle_step(self.x[drive], self.y[drive], self.yaw[drive], v, steer, acc, self.wheelbase[drive], dt)
+        target, _ = self.table.pose_offset(
+            la_lane[:, 0], la_s[:, 0], self.lane_offset[drive]
+        )
+        steer = pure_pursuit_steer(
+            self.x[drive],
+            self.y[drive],
+            self.yaw[drive],
+            target,
+            self.wheelbase[drive],
+            0.6,
+        )
+        x, y, yaw, v_new = bicycle_step(
+            self.x[drive],
+            self.y[drive],
+            self.yaw[drive],
+            v,
+            steer,
+            acc,
+            self.wheelbase[drive],
+            dt,
+        )
         self.x[drive], self.y[drive], self.yaw[drive], self.v[drive] = x, y, yaw, v_new
         # s follows the body: advance by the distance travelled, then correct
         # it with one projection step onto the lane tangent (no drift)
@@ -492,16 +610,33 @@ class Traffic:
         lane = self.lane[drive]
         runs_red = (self.flags[drive] & FLAG_RUNS_RED) != 0
         group = self.table.signal_group[lane]
-        state = np.where(group >= 0, signal_states[np.maximum(group, 0)] if len(signal_states) else 0, -1)
+        state = np.where(
+            group >= 0,
+            signal_states[np.maximum(group, 0)] if len(signal_states) else 0,
+            -1,
+        )
         red = (state == int(SignalState.RED)) & ~runs_red
         stop_lane = self.table.has_stop_sign[lane]
-        arrived = stop_lane & np.isnan(self.stopped_at[drive]) & (v < 0.3) & (remaining > -1.5) & (remaining < 3.0)
+        arrived = (
+            stop_lane
+            & np.isnan(self.stopped_at[drive])
+            & (v < 0.3)
+            & (remaining > -1.5)
+            & (remaining < 3.0)
+        )
         self.stopped_at[drive[arrived]] = t
         granted = (self.flags[drive] & FLAG_GRANTED) != 0
         rescind = granted & red & (remaining > v * v / (2 * 4.0) + 1.0)
         self.flags[drive[rescind]] &= ~FLAG_GRANTED
         granted &= ~rescind
-        unserved = stop_lane & ~runs_red & (np.isnan(self.stopped_at[drive]) | (t - self.stopped_at[drive] < STOP_SIGN_WAIT_S))
+        unserved = (
+            stop_lane
+            & ~runs_red
+            & (
+                np.isnan(self.stopped_at[drive])
+                | (t - self.stopped_at[drive] < STOP_SIGN_WAIT_S)
+            )
+        )
         hold = approaching & ~granted & (red | unserved)
         gap[hold] = np.maximum(remaining[hold], 0.0)
         # far from the line a refusal stands for a few ticks before it is asked again
@@ -512,8 +647,14 @@ class Traffic:
         gap[late] = 0.0
         for k in np.flatnonzero(ask):
             i = int(drive[k])
-            if due[k] and self._may_enter(i, int(self.path[i, 0]), max(float(remaining[k]), 0.0), t, occupancy,
-                                          signal_states):
+            if due[k] and self._may_enter(
+                i,
+                int(self.path[i, 0]),
+                max(float(remaining[k]), 0.0),
+                t,
+                occupancy,
+                signal_states,
+            ):
                 self.flags[i] |= FLAG_GRANTED
             else:
                 gap[k] = max(float(remaining[k]), 0.0)
@@ -539,7 +680,9 @@ class Traffic:
                 if was_connector:
                     self.flags[i] &= ~FLAG_GRANTED
 
-    def _lane_changes(self, drive: np.ndarray, dt: float, occupancy: dict[int, list[Occupant]]) -> None:
+    def _lane_changes(
+        self, drive: np.ndarray, dt: float, occupancy: dict[int, list[Occupant]]
+    ) -> None:
         self.lc_timer[drive] -= dt
         due = drive[(self.lc_timer[drive] <= 0.0)]
         for i in due:
@@ -548,15 +691,24 @@ class Traffic:
             if self.flags[i] & (FLAG_NO_LANE_CHANGE | FLAG_GRANTED) or self.v[i] < 1.0:
                 continue
             lane = self.town.lanes[int(self.lane[i])]
-            # not just after a junction (cars still coming out of it) nor just before one
-            if lane.is_connector or self.s[i] > lane.length - 30.0 or self.s[i] < LANE_CHANGE_AFTER_JUNCTION_M:
+            # not just after a junction (cars still leave it) nor just before one
+            if (
+                lane.is_connector
+                or self.s[i] > lane.length - 30.0
+                or self.s[i] < LANE_CHANGE_AFTER_JUNCTION_M
+            ):
                 continue
             current = self._lane_accel(i, int(lane.id), occupancy)
             best, best_gain = -1, 0.3
-            for target, same, bias in ((lane.left_id, lane.left_same_direction, 0.0), (lane.right_id, lane.right_same_direction, 0.15)):
+            for target, same, bias in (
+                (lane.left_id, lane.left_same_direction, 0.0),
+                (lane.right_id, lane.right_same_direction, 0.15),
+            ):
                 if target < 0 or not same:
                     continue
-                new_acc, follower_change, safe = self._lane_accel_after(i, target, occupancy)
+                new_acc, follower_change, safe = self._lane_accel_after(
+                    i, target, occupancy
+                )
                 if not safe:
                     continue
                 gain = new_acc - current + 0.2 * follower_change + bias
@@ -568,7 +720,9 @@ class Traffic:
                 self._extend_path(i)
                 self.lc_timer[i] = 4.0
 
-    def _lane_leader(self, i: int, lane: int, occupancy: dict[int, list[Occupant]]) -> tuple[float, float]:
+    def _lane_leader(
+        self, i: int, lane: int, occupancy: dict[int, list[Occupant]]
+    ) -> tuple[float, float]:
         gap, lead_v = math.inf, 0.0
         for occ in occupancy.get(lane, ()):
             if occ.key == i:
@@ -578,14 +732,28 @@ class Traffic:
                 gap, lead_v = d, occ.v
         return gap, lead_v
 
-    def _lane_accel(self, i: int, lane: int, occupancy: dict[int, list[Occupant]]) -> float:
+    def _lane_accel(
+        self, i: int, lane: int, occupancy: dict[int, list[Occupant]]
+    ) -> float:
         gap, lead_v = self._lane_leader(i, lane, occupancy)
         v = self.v[i]
         v0 = self.table.speed_cap[lane] * self.v_factor[i]
-        return float(idm_accel(np.array([v]), np.array([v0]), np.array([gap]), np.array([v - lead_v]),
-                               self.a_max[i], self.b_comf[i], self.headway[i], self.jam[i])[0])
+        return float(
+            idm_accel(
+                np.array([v]),
+                np.array([v0]),
+                np.array([gap]),
+                np.array([v - lead_v]),
+                self.a_max[i],
+                self.b_comf[i],
+                self.headway[i],
+                self.jam[i],
+            )[0]
+        )
 
-    def _lane_accel_after(self, i: int, lane: int, occupancy: dict[int, list[Occupant]]) -> tuple[float, float, bool]:
+    def _lane_accel_after(
+        self, i: int, lane: int, occupancy: dict[int, list[Occupant]]
+    ) -> tuple[float, float, bool]:
         new_acc = self._lane_accel(i, lane, occupancy)
         follower, f_gap = None, math.inf
         # followers on the target lane and on the connectors feeding it
@@ -601,19 +769,33 @@ class Traffic:
                 follower, f_gap = occ, d
         if follower is None:
             return new_acc, 0.0, True
-        if f_gap < 2.0 or follower.key < 0 and f_gap < 8.0:
+        if f_gap < 2.0 or (follower.key < 0 and f_gap < 8.0):
             return new_acc, 0.0, False
         fv = follower.v
-        after = float(idm_accel(np.array([fv]), np.array([max(fv, 8.0)]), np.array([f_gap]), np.array([fv - self.v[i]]),
-                                2.5, 3.0, 1.5, 2.0)[0])
+        after = float(
+            idm_accel(
+                np.array([fv]),
+                np.array([max(fv, 8.0)]),
+                np.array([f_gap]),
+                np.array([fv - self.v[i]]),
+                2.5,
+                3.0,
+                1.5,
+                2.0,
+            )[0]
+        )
         return new_acc, after, after > -3.0
 
-    def _bookkeeping(self, drive: np.ndarray, dt: float, t: float, ego_xy: np.ndarray) -> None:
+    def _bookkeeping(
+        self, drive: np.ndarray, dt: float, t: float, ego_xy: np.ndarray
+    ) -> None:
         self.ego_xy = ego_xy
         still = self.v[drive] < 0.1
         self.still_s[drive] = np.where(still, self.still_s[drive] + dt, 0.0)
         behind_static = still & np.isin(self.blocker[drive], list(self.static_ids))
-        self.static_wait_s[drive] = np.where(behind_static, self.static_wait_s[drive] + dt, 0.0)
+        self.static_wait_s[drive] = np.where(
+            behind_static, self.static_wait_s[drive] + dt, 0.0
+        )
         # a background car stuck behind a static obstacle leaves (turns off the road)
         for i in drive[self.static_wait_s[drive] > STATIC_WAIT_RESPAWN_S]:
             if self.background[int(i)]:
@@ -621,7 +803,9 @@ class Traffic:
         for i in drive[self.still_s[drive] > JUNCTION_STUCK_RESPAWN_S]:
             i = int(i)
             if self.blocker[i] == self.ego_id and self._head_on(i):
-                self._respawn(i)  # deadlock breaker: it faced the ego in its lane too long
+                self._respawn(
+                    i
+                )  # deadlock breaker: it faced the ego in its lane too long
                 continue
             if not self.background[i]:
                 continue
@@ -630,22 +814,33 @@ class Traffic:
             limit = JUNCTION_STUCK_RESPAWN_S if lane.is_connector else STUCK_RESPAWN_S
             if self.still_s[i] > limit and not (at_red and self.still_s[i] < 90.0):
                 far = np.hypot(self.x[i] - ego_xy[0], self.y[i] - ego_xy[1]) > 25.0
-                # facing the ego head-on (it borrowed our lane) for long: give way by leaving
+                # facing the ego head-on (it borrowed our lane) too long: leave
                 if far or lane.is_connector or self.blocker[i] == self.ego_id:
                     self._respawn(i)
 
     def _head_on(self, i: int) -> bool:
         """Whether the ego faces vehicle ``i`` (heading roughly opposite)."""
         dx, dy = self.ego_xy[0] - self.x[i], self.ego_xy[1] - self.y[i]
-        return math.hypot(dx, dy) < 30.0 and abs(float(wrap_angle(self.ego_yaw - self.yaw[i]))) > math.radians(120)
+        return math.hypot(dx, dy) < 30.0 and abs(
+            float(wrap_angle(self.ego_yaw - self.yaw[i]))
+        ) > math.radians(120)
 
     # -- spawning --------------------------------------------------------------
-    def spawn_point(self, others: np.ndarray, ego_xy: np.ndarray, min_ego_m: float, clearance_m: float = 12.0,
-                    tries: int = 60) -> tuple[int, float] | None:
+    def spawn_point(
+        self,
+        others: np.ndarray,
+        ego_xy: np.ndarray,
+        min_ego_m: float,
+        clearance_m: float = 12.0,
+        tries: int = 60,
+    ) -> tuple[int, float] | None:
         """A random free spot on a driving lane, away from ``others`` and the ego."""
         lanes = [
-            lane for lane in self.town.lanes
-            if not lane.is_connector and lane.length > 20.0 and lane.id not in self.blocked_lanes
+            lane
+            for lane in self.town.lanes
+            if not lane.is_connector
+            and lane.length > 20.0
+            and lane.id not in self.blocked_lanes
         ]
         weights = np.array([lane.length for lane in lanes])
         weights /= weights.sum()
@@ -655,7 +850,11 @@ class Traffic:
             p = lane.position(s)
             if np.hypot(*(p - ego_xy)) < min_ego_m:
                 continue
-            if len(others) and np.min(np.hypot(others[:, 0] - p[0], others[:, 1] - p[1])) < clearance_m:
+            if (
+                len(others)
+                and np.min(np.hypot(others[:, 0] - p[0], others[:, 1] - p[1]))
+                < clearance_m
+            ):
                 continue
             return lane.id, s
         return None
@@ -665,12 +864,14 @@ class Traffic:
         return np.column_stack((self.x[idx], self.y[idx]))
 
     def _respawn(self, i: int) -> None:
-        """Move a background car to a fresh spot (or just free a scripted one's slot)."""
+        """Move a background car to a fresh spot (a scripted one just leaves)."""
         background = bool(self.background[i])
         self.remove(i)
         if not background:
             return
-        spot = self.spawn_point(np.vstack((self.positions(), self.extra_xy)), self.ego_xy, 60.0)
+        spot = self.spawn_point(
+            np.vstack((self.positions(), self.extra_xy)), self.ego_xy, 60.0
+        )
         if spot is None:
             return
         self.respawns += 1

@@ -15,8 +15,13 @@ import numpy as np
 
 from schemas.route import RouteSpec
 from schemas.sim import ActorKind, SignalState
-from services.sim.scoring import DenseRoute, RouteScorer, TickSample, tail_crosses_stop_line
-from services.sim.world.corridor import Footprints, footprints
+from services.sim.scoring import (
+    DenseRoute,
+    RouteScorer,
+    TickSample,
+    tail_crosses_stop_line,
+)
+from services.sim.world.corridor import footprints
 from services.sim.world.geometry import box_corners, point_in_polygon, wrap_angle
 from services.sim.world.kinematics import (
     EGO_LENGTH_M,
@@ -35,7 +40,15 @@ from services.sim.world.sensors import Scene, SensorRig, SensorSpec
 from services.sim.world.towns import load_town
 from services.sim.world.traffic import FLAG_STATIC, Occupant, Traffic, VehicleMode
 
-__all__ = ["Control", "Ego", "SensorReading", "TruthState", "World", "WorldConfig", "WorldEvent"]
+__all__ = [
+    "Control",
+    "Ego",
+    "SensorReading",
+    "TruthState",
+    "World",
+    "WorldConfig",
+    "WorldEvent",
+]
 
 EGO_ID = 1
 """Actor id of the ego."""
@@ -44,7 +57,7 @@ DISTANCE_LIGHT_M = 15.0
 STOP_PROXIMITY_M = 50.0
 """Stop signs this close can target the ego (LB1.0 RunningStopTest)."""
 OUT_OF_LANE_M = 1.3
-"""Allowed distance beyond a lane edge (LB1.0 OutsideRouteLanesTest ALLOWED_OUT_DISTANCE)."""
+"""Allowed distance beyond a lane edge (LB1.0 ALLOWED_OUT_DISTANCE)."""
 WRONG_WAY_RAD = math.radians(120.0)
 """A lane heading this far from the ego's counts as the opposite direction."""
 
@@ -122,7 +135,14 @@ class TruthState:
 class World:
     """One route's world, from route start to route end."""
 
-    def __init__(self, spec: RouteSpec, *, seed: int = 0, config: WorldConfig | None = None, index: int = 0) -> None:
+    def __init__(
+        self,
+        spec: RouteSpec,
+        *,
+        seed: int = 0,
+        config: WorldConfig | None = None,
+        index: int = 0,
+    ) -> None:
         self.config = config or WorldConfig()
         self.dt = self.config.dt_s
         self.spec = spec
@@ -130,7 +150,9 @@ class World:
         self.route: PlannedRoute = plan_route(self.town, spec)
         self.table = LaneTable(self.town)
         seq = np.random.SeedSequence([seed, zlib.crc32(spec.id.encode())])
-        rng_traffic, rng_peds, rng_sensors, rng_scen, rng_noise = (np.random.default_rng(s) for s in seq.spawn(5))
+        rng_traffic, rng_peds, rng_sensors, rng_scen, rng_noise = (
+            np.random.default_rng(s) for s in seq.spawn(5)
+        )
         self.scenario_rng = rng_scen
         self._noise_rng = rng_noise
         self._next_aid = 100
@@ -146,7 +168,9 @@ class World:
         self._static_dirty = True
         self._forced: dict[int, tuple[SignalState, float]] = {}
         self._noise: tuple[float, float, float] = (0.0, 0.0, -1.0)
-        self.scorer = RouteScorer(spec.id, index, DenseRoute.from_polyline(self.route.dense))
+        self.scorer = RouteScorer(
+            spec.id, index, DenseRoute.from_polyline(self.route.dense)
+        )
         self.progress_m = 0.0
         self.ended: str | None = None
         self.sensors = SensorRig(self.town, self.config.sensors, rng_sensors)
@@ -154,7 +178,9 @@ class World:
         self._next_conn = self._next_connector_of_lane()
         self.ego_lane, self.ego_s = -1, 0.0
         self._locate_ego()
-        self.scenarios: list[Scenario] = [build_scenario(s, i) for i, s in enumerate(spec.scenarios)]
+        self.scenarios: list[Scenario] = [
+            build_scenario(s, i) for i, s in enumerate(spec.scenarios)
+        ]
         for scenario in self.scenarios:
             scenario.setup(self)
         self._update_statics()
@@ -164,9 +190,15 @@ class World:
         self._scene_static = self._static_scene()
         self._signals = self._signal_states()
         self._stop_target: int | None = None
-        self._stop_centres = np.array([s.trigger.mean(axis=0) for s in self.town.stop_signs]).reshape(-1, 2)
-        self._lines = [(g.id, line) for g in self.town.signal_groups for line in g.stop_lines]
-        self._line_mid = np.array([line.mean(axis=0) for _, line in self._lines]).reshape(-1, 2)
+        self._stop_centres = np.array(
+            [s.trigger.mean(axis=0) for s in self.town.stop_signs]
+        ).reshape(-1, 2)
+        self._lines = [
+            (g.id, line) for g in self.town.signal_groups for line in g.stop_lines
+        ]
+        self._line_mid = np.array(
+            [line.mean(axis=0) for _, line in self._lines]
+        ).reshape(-1, 2)
         self.events: list[WorldEvent] = []
 
     # -- ids and spawning ------------------------------------------------------------
@@ -181,15 +213,40 @@ class World:
             self._static_dirty = True
         return slot
 
-    def spawn_walker_scripted(self, path: np.ndarray, speed_mps: float, start_s: float,
-                              kind: ActorKind = ActorKind.PEDESTRIAN) -> Walker:
-        return self.peds.add_scripted(self._new_id(), path, speed_mps, start_s, kind=kind)
+    def spawn_walker_scripted(
+        self,
+        path: np.ndarray,
+        speed_mps: float,
+        start_s: float,
+        kind: ActorKind = ActorKind.PEDESTRIAN,
+    ) -> Walker:
+        return self.peds.add_scripted(
+            self._new_id(), path, speed_mps, start_s, kind=kind
+        )
 
-    def add_prop(self, x: float, y: float, yaw: float, length: float, width: float,
-                 colour: tuple[float, float, float], label: str) -> int:
+    def add_prop(
+        self,
+        x: float,
+        y: float,
+        yaw: float,
+        length: float,
+        width: float,
+        colour: tuple[float, float, float],
+        label: str,
+    ) -> int:
         aid = self._new_id()
-        self.props.append({"id": aid, "x": x, "y": y, "yaw": yaw, "length": length, "width": width,
-                           "colour": np.array(colour, np.float32), "label": label})
+        self.props.append(
+            {
+                "id": aid,
+                "x": x,
+                "y": y,
+                "yaw": yaw,
+                "length": length,
+                "width": width,
+                "colour": np.array(colour, np.float32),
+                "label": label,
+            }
+        )
         self._static_dirty = True
         return aid
 
@@ -197,18 +254,26 @@ class World:
         """Tell traffic which actors are static obstacles and which lanes they block."""
         tr = self.traffic
         static = np.flatnonzero(tr.active & ((tr.flags & FLAG_STATIC) != 0))
-        tr.static_ids = {int(tr.aid[i]) for i in static} | {int(p["id"]) for p in self.props}
+        tr.static_ids = {int(tr.aid[i]) for i in static} | {
+            int(p["id"]) for p in self.props
+        }
         blocked = {int(tr.lane[i]) for i in static if tr.lane[i] >= 0}
         for p in self.props:
             for lane_id, _s, _off, dist in self.town.index.nearby(p["x"], p["y"], 4.0):
-                if dist < self.town.lanes[lane_id].width_m / 2 and not self.town.lanes[lane_id].is_connector:
+                if (
+                    dist < self.town.lanes[lane_id].width_m / 2
+                    and not self.town.lanes[lane_id].is_connector
+                ):
                     blocked.add(lane_id)
         tr.blocked_lanes = blocked
 
     def spot_free(self, lane: int, s: float, clearance_m: float) -> bool:
         p = self.town.lanes[lane].position(s)
         pts = self._all_xy()
-        return len(pts) == 0 or float(np.min(np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1]))) > clearance_m
+        return (
+            len(pts) == 0
+            or float(np.min(np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1]))) > clearance_m
+        )
 
     def _all_xy(self) -> np.ndarray:
         parts = [self.traffic.positions(), np.array([[self.ego.x, self.ego.y]])]
@@ -230,8 +295,15 @@ class World:
                 x, y, yaw = spots[k]
                 if math.hypot(x - start[0], y - start[1]) < 8.0:
                     continue
-                slot = self.traffic.add(self._new_id(), 0, 0.0, mode=VehicleMode.PARKED, flags=FLAG_STATIC,
-                                        pose=(x, y, yaw), length=float(rng.uniform(4.2, 4.9)))
+                slot = self.traffic.add(
+                    self._new_id(),
+                    0,
+                    0.0,
+                    mode=VehicleMode.PARKED,
+                    flags=FLAG_STATIC,
+                    pose=(x, y, yaw),
+                    length=float(rng.uniform(4.2, 4.9)),
+                )
                 self.traffic.lane[slot] = -1
         ego_xy = np.array([self.ego.x, self.ego.y])
         for _ in range(traffic.vehicles):
@@ -239,7 +311,13 @@ class World:
             if spot is None:
                 break
             lane = self.town.lanes[spot[0]]
-            self.traffic.add(self._new_id(), spot[0], spot[1], v=0.5 * lane.speed_limit_mps, background=True)
+            self.traffic.add(
+                self._new_id(),
+                spot[0],
+                spot[1],
+                v=0.5 * lane.speed_limit_mps,
+                background=True,
+            )
         for _ in range(traffic.pedestrians):
             if self.peds.add_background(self._new_id()) is None:
                 break
@@ -247,7 +325,12 @@ class World:
     # -- route helpers for scenarios -------------------------------------------------
     def _connector_marks(self) -> list[tuple[int, float, float]]:
         lanes = self.route.dense_lane
-        s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(self.route.dense, axis=0), axis=1))))
+        s = np.concatenate(
+            (
+                [0.0],
+                np.cumsum(np.linalg.norm(np.diff(self.route.dense, axis=0), axis=1)),
+            )
+        )
         runs = []
         i = 0
         while i < len(lanes):
@@ -283,7 +366,9 @@ class World:
                 return d1
         return None
 
-    def control_noise(self, steer_std: float, throttle_std: float, duration_s: float) -> None:
+    def control_noise(
+        self, steer_std: float, throttle_std: float, duration_s: float
+    ) -> None:
         self._noise = (steer_std, throttle_std, self.t + duration_s)
 
     def force_green(self, group: int, duration_s: float) -> None:
@@ -294,11 +379,16 @@ class World:
         for other in town.signal_groups:
             if other.junction_id == g.junction_id:
                 same = math.isclose(other.green_start_s, g.green_start_s)
-                self._forced[other.id] = (SignalState.GREEN if same else SignalState.RED, until)
+                self._forced[other.id] = (
+                    SignalState.GREEN if same else SignalState.RED,
+                    until,
+                )
 
     # -- per-tick pieces ---------------------------------------------------------------
     def _signal_states(self) -> np.ndarray:
-        states = np.array([int(g.state_at(self.t)) for g in self.town.signal_groups], dtype=np.uint8)
+        states = np.array(
+            [int(g.state_at(self.t)) for g in self.town.signal_groups], dtype=np.uint8
+        )
         for gid, (state, until) in list(self._forced.items()):
             if self.t < until:
                 states[gid] = int(state)
@@ -308,7 +398,9 @@ class World:
 
     def _locate_ego(self) -> None:
         self._near_ego = self.town.index.nearby(self.ego.x, self.ego.y, 6.0)
-        found = self.town.locate(self.ego.x, self.ego.y, self.ego.yaw, near=self._near_ego)
+        found = self.town.locate(
+            self.ego.x, self.ego.y, self.ego.yaw, near=self._near_ego
+        )
         if found is None:
             self.ego_lane, self.ego_s = -1, 0.0
         else:
@@ -320,24 +412,48 @@ class World:
         if not posts:
             return np.zeros((0, 4, 2))
         p = np.array(posts)
-        return box_corners(p[:, 0], p[:, 1], np.zeros(len(p)), np.full(len(p), 0.3), np.full(len(p), 0.3))
+        return box_corners(
+            p[:, 0],
+            p[:, 1],
+            np.zeros(len(p)),
+            np.full(len(p), 0.3),
+            np.full(len(p), 0.3),
+        )
 
     def _static_scene(self) -> Scene:
         buildings = [b for b in self.town.buildings if len(b) == 4]
         parts = []
         if buildings:
-            parts.append(Scene.boxes(np.array(buildings), np.full((len(buildings), 3), (0.55, 0.45, 0.4)), True))
+            parts.append(
+                Scene.boxes(
+                    np.array(buildings),
+                    np.full((len(buildings), 3), (0.55, 0.45, 0.4)),
+                    True,
+                )
+            )
         if len(self._posts):
-            parts.append(Scene.boxes(self._posts, np.full((len(self._posts), 3), (0.3, 0.3, 0.3)), True))
+            parts.append(
+                Scene.boxes(
+                    self._posts, np.full((len(self._posts), 3), (0.3, 0.3, 0.3)), True
+                )
+            )
         if self.props:
             corners = box_corners(
-                np.array([p["x"] for p in self.props]), np.array([p["y"] for p in self.props]),
-                np.array([p["yaw"] for p in self.props]), np.array([p["length"] for p in self.props]),
+                np.array([p["x"] for p in self.props]),
+                np.array([p["y"] for p in self.props]),
+                np.array([p["yaw"] for p in self.props]),
+                np.array([p["length"] for p in self.props]),
                 np.array([p["width"] for p in self.props]),
             )
-            parts.append(Scene.boxes(corners, np.array([p["colour"] for p in self.props]), True))
+            parts.append(
+                Scene.boxes(corners, np.array([p["colour"] for p in self.props]), True)
+            )
         self._static_dirty = False
-        return Scene.join(*parts) if parts else Scene.boxes(np.zeros((0, 4, 2)), np.zeros((0, 3)), True)
+        return (
+            Scene.join(*parts)
+            if parts
+            else Scene.boxes(np.zeros((0, 4, 2)), np.zeros((0, 3)), True)
+        )
 
     def _actors(self) -> dict[str, np.ndarray]:
         """Every dynamic actor and prop as flat arrays (ego first)."""
@@ -345,23 +461,48 @@ class World:
         idx = np.flatnonzero(tr.active)
         walkers = self.peds.walkers
         props = self.props
-        ids = [np.array([EGO_ID]), tr.aid[idx], np.array([w.aid for w in walkers], dtype=np.int64),
-               np.array([p["id"] for p in props], dtype=np.int64)]
-        kinds = [np.array([int(ActorKind.VEHICLE)]), tr.kind[idx].astype(np.int64),
-                 np.array([int(w.kind) for w in walkers], dtype=np.int64),
-                 np.full(len(props), int(ActorKind.STATIC))]
-        def col(name_e: float, tr_arr: np.ndarray, walk: list[float], prop: list[float]) -> np.ndarray:
-            return np.concatenate(([name_e], tr_arr[idx], np.array(walk, float), np.array(prop, float)))
+        ids = [
+            np.array([EGO_ID]),
+            tr.aid[idx],
+            np.array([w.aid for w in walkers], dtype=np.int64),
+            np.array([p["id"] for p in props], dtype=np.int64),
+        ]
+        kinds = [
+            np.array([int(ActorKind.VEHICLE)]),
+            tr.kind[idx].astype(np.int64),
+            np.array([int(w.kind) for w in walkers], dtype=np.int64),
+            np.full(len(props), int(ActorKind.STATIC)),
+        ]
+
+        def col(
+            name_e: float, tr_arr: np.ndarray, walk: list[float], prop: list[float]
+        ) -> np.ndarray:
+            return np.concatenate(
+                ([name_e], tr_arr[idx], np.array(walk, float), np.array(prop, float))
+            )
+
         e = self.ego
         return {
             "ids": np.concatenate(ids),
             "kinds": np.concatenate(kinds),
             "x": col(e.x, tr.x, [w.x for w in walkers], [p["x"] for p in props]),
             "y": col(e.y, tr.y, [w.y for w in walkers], [p["y"] for p in props]),
-            "yaw": col(e.yaw, tr.yaw, [w.yaw for w in walkers], [p["yaw"] for p in props]),
+            "yaw": col(
+                e.yaw, tr.yaw, [w.yaw for w in walkers], [p["yaw"] for p in props]
+            ),
             "v": col(e.v, tr.v, [w.v for w in walkers], [0.0] * len(props)),
-            "length": col(e.length, tr.length, [w.length_m for w in walkers], [p["length"] for p in props]),
-            "width": col(e.width, tr.width, [w.width_m for w in walkers], [p["width"] for p in props]),
+            "length": col(
+                e.length,
+                tr.length,
+                [w.length_m for w in walkers],
+                [p["length"] for p in props],
+            ),
+            "width": col(
+                e.width,
+                tr.width,
+                [w.width_m for w in walkers],
+                [p["width"] for p in props],
+            ),
             "slots": idx,
         }
 
@@ -372,19 +513,36 @@ class World:
         lanes = self.town.lanes
         for i in idx:
             lane_id = int(tr.lane[i])
-            here = Occupant(int(i), float(tr.s[i]), float(tr.v[i]), float(tr.length[i]), next_lane=int(tr.path[i, 0]))
+            here = Occupant(
+                int(i),
+                float(tr.s[i]),
+                float(tr.v[i]),
+                float(tr.length[i]),
+                next_lane=int(tr.path[i, 0]),
+            )
             occ.setdefault(lane_id, []).append(here)
             # a car changing lanes still fills the lane it is leaving
             lateral = float(tr.lateral[i])
             if abs(lateral) > 1.0:
                 lane = lanes[lane_id]
-                side, same = (lane.left_id, lane.left_same_direction) if lateral > 0 else (lane.right_id, lane.right_same_direction)
+                side, same = (
+                    (lane.left_id, lane.left_same_direction)
+                    if lateral > 0
+                    else (lane.right_id, lane.right_same_direction)
+                )
                 if side >= 0 and same:
                     occ.setdefault(side, []).append(here)
         if self.ego_lane >= 0:
             nxt = self._next_conn.get(self.ego_lane, -1)
             occ.setdefault(self.ego_lane, []).append(
-                Occupant(-1, self.ego_s, self.ego.v, self.ego.length, priority=self.ego.v > 1.0, next_lane=nxt)
+                Occupant(
+                    -1,
+                    self.ego_s,
+                    self.ego.v,
+                    self.ego.length,
+                    priority=self.ego.v > 1.0,
+                    next_lane=nxt,
+                )
             )
         return occ
 
@@ -402,8 +560,13 @@ class World:
             if not scenario.fired and self.progress_m >= scenario.trigger_m:
                 scenario.fired = True
                 scenario.trigger(self)
-                self.events.append(WorldEvent("scenario_triggered", f"{scenario.id} triggered",
-                                              detail={"scenario": scenario.id, "type": scenario.kind.value}))
+                self.events.append(
+                    WorldEvent(
+                        "scenario_triggered",
+                        f"{scenario.id} triggered",
+                        detail={"scenario": scenario.id, "type": scenario.kind.value},
+                    )
+                )
             if scenario.fired and not scenario.done:
                 scenario.update(self)
         if self._static_dirty:
@@ -411,21 +574,37 @@ class World:
             self._update_statics()
         self._signals = self._signal_states()
         actors = self._actors()
-        feet = footprints(actors["ids"], actors["x"], actors["y"], actors["yaw"], actors["v"], actors["length"], actors["width"])
+        feet = footprints(
+            actors["ids"],
+            actors["x"],
+            actors["y"],
+            actors["yaw"],
+            actors["v"],
+            actors["length"],
+            actors["width"],
+        )
         occupancy = self._occupancy()
         ego_xy = np.array([self.ego.x, self.ego.y])
         if self.peds.walkers:
             self.traffic.extra_xy = self.peds.states()[:, :2]
         self.traffic.ego_yaw = self.ego.yaw
         self.traffic.step(dt, self.t, feet, occupancy, self._signals, ego_xy)
-        vehicles = np.column_stack((actors["x"], actors["y"], actors["yaw"], actors["v"]))[
-            np.isin(actors["kinds"], (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))
-        ]
+        vehicles = np.column_stack(
+            (actors["x"], actors["y"], actors["yaw"], actors["v"])
+        )[np.isin(actors["kinds"], (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))]
         self.peds.step(dt, self.t, self._signals, vehicles)
         actors = self._actors()
         self._actors_now = actors
-        self.physics.sync(actors["ids"], actors["kinds"], actors["x"], actors["y"], actors["yaw"],
-                          actors["length"], actors["width"], EGO_ID)
+        self.physics.sync(
+            actors["ids"],
+            actors["kinds"],
+            actors["x"],
+            actors["y"],
+            actors["yaw"],
+            actors["length"],
+            actors["width"],
+            EGO_ID,
+        )
         contacts = self.physics.step(dt)
         self.t += dt
         self.tick += 1
@@ -445,12 +624,23 @@ class World:
         brake = float(np.clip(control.brake, 0.0, 1.0))
         e.applied = Control(steer, throttle, brake)
         e.delta += (steer * p.max_steer_rad - e.delta) * min(dt / p.steer_tau_s, 1.0)
-        accel = throttle * p.max_accel_mps2 * max(0.0, 1.0 - e.v / p.top_speed_mps) - brake * p.max_brake_mps2
+        accel = (
+            throttle * p.max_accel_mps2 * max(0.0, 1.0 - e.v / p.top_speed_mps)
+            - brake * p.max_brake_mps2
+        )
         accel -= p.drag_per_mps * e.v
         if e.v <= 0.0 and accel < 0.0:
             accel = 0.0
-        x, y, yaw, v = bicycle_step(np.array([e.x]), np.array([e.y]), np.array([e.yaw]), np.array([e.v]),
-                                    np.array([e.delta]), np.array([accel]), EGO_WHEELBASE_M, dt)
+        x, y, yaw, v = bicycle_step(
+            np.array([e.x]),
+            np.array([e.y]),
+            np.array([e.yaw]),
+            np.array([e.v]),
+            np.array([e.delta]),
+            np.array([accel]),
+            EGO_WHEELBASE_M,
+            dt,
+        )
         e.x, e.y, e.yaw, e.v = float(x[0]), float(y[0]), float(yaw[0]), float(v[0])
 
     # -- infractions and score ---------------------------------------------------------
@@ -459,12 +649,17 @@ class World:
             return None
         px, py, pyaw = self._prev_pose
         e = self.ego
-        near = np.flatnonzero(np.hypot(self._line_mid[:, 0] - e.x, self._line_mid[:, 1] - e.y) <= DISTANCE_LIGHT_M)
+        near = np.flatnonzero(
+            np.hypot(self._line_mid[:, 0] - e.x, self._line_mid[:, 1] - e.y)
+            <= DISTANCE_LIGHT_M
+        )
         for k in near:
             gid, line = self._lines[int(k)]
             if self._signals[gid] != int(SignalState.RED):
                 continue
-            if tail_crosses_stop_line(e.x, e.y, e.yaw, px, py, pyaw, e.length / 2, line[0], line[1]):
+            if tail_crosses_stop_line(
+                e.x, e.y, e.yaw, px, py, pyaw, e.length / 2, line[0], line[1]
+            ):
                 return f"light-{gid}"
         return None
 
@@ -479,7 +674,9 @@ class World:
         lane = self.town.lanes[self.ego_lane]
         if abs(float(wrap_angle(lane.heading_at(self.ego_s) - e.yaw))) > math.pi / 2:
             return None, False
-        ahead = lane.centre.position(np.linspace(self.ego_s, min(self.ego_s + 20.0, lane.length), 21))
+        ahead = lane.centre.position(
+            np.linspace(self.ego_s, min(self.ego_s + 20.0, lane.length), 21)
+        )
         probe = np.vstack(([e.x, e.y], ahead))
         for k in near:
             stop = self.town.stop_signs[int(k)]
@@ -496,7 +693,11 @@ class World:
         lane_id, s, _off, dist = near[0]
         lane = self.town.lanes[lane_id]
         outside = dist > lane.width_m / 2 + OUT_OF_LANE_M
-        in_junction = any(self.town.lanes[n[0]].is_connector and n[3] < self.town.lanes[n[0]].width_m / 2 for n in near)
+        in_junction = any(
+            self.town.lanes[n[0]].is_connector
+            and n[3] < self.town.lanes[n[0]].width_m / 2
+            for n in near
+        )
         wrong = False
         if not in_junction and not lane.is_connector and dist < lane.width_m / 2:
             wrong = abs(float(wrap_angle(lane.heading_at(s) - e.yaw))) > WRONG_WAY_RAD
@@ -522,7 +723,15 @@ class World:
         status = self.scorer.update(sample)
         self.progress_m = self.scorer.progress_m
         for inf in self.scorer.infractions[before:]:
-            self.events.append(WorldEvent("infraction", inf.message, infraction=str(inf.kind), x_m=inf.x_m, y_m=inf.y_m))
+            self.events.append(
+                WorldEvent(
+                    "infraction",
+                    inf.message,
+                    infraction=str(inf.kind),
+                    x_m=inf.x_m,
+                    y_m=inf.y_m,
+                )
+            )
         if status is not None:
             self.ended = status
             self.events.append(WorldEvent("route_ended", status))
@@ -532,9 +741,16 @@ class World:
         """Boxes of every moving actor but the ego (props are in the static scene)."""
         keep = actors["ids"] != EGO_ID
         keep &= actors["kinds"] != int(ActorKind.STATIC)
-        corners = box_corners(actors["x"][keep], actors["y"][keep], actors["yaw"][keep],
-                              actors["length"][keep], actors["width"][keep])
-        colours = actors["colours"] if "colours" in actors else self._actor_colours(actors)
+        corners = box_corners(
+            actors["x"][keep],
+            actors["y"][keep],
+            actors["yaw"][keep],
+            actors["length"][keep],
+            actors["width"][keep],
+        )
+        colours = (
+            actors["colours"] if "colours" in actors else self._actor_colours(actors)
+        )
         return Scene.boxes(corners, colours[keep], False)
 
     def _actor_colours(self, actors: dict[str, np.ndarray]) -> np.ndarray:
@@ -558,10 +774,18 @@ class World:
         near = np.hypot(actors["x"] - e.x, actors["y"] - e.y) < radius + 10.0
         local = {k: (v[near] if k != "slots" else v) for k, v in actors.items()}
         local["colours"] = self._actor_colours(actors)[near]
-        scene = Scene.join(SensorRig.near_scene(self._scene_static, e.x, e.y, radius), self.dynamic_scene(local))
+        scene = Scene.join(
+            SensorRig.near_scene(self._scene_static, e.x, e.y, radius),
+            self.dynamic_scene(local),
+        )
         bev = self.sensors.bev(e.x, e.y, e.yaw, scene)
         cams = self.sensors.cameras(e.x, e.y, e.yaw, scene, self._signals)
-        return SensorReading(bev=bev, cameras=cams, speed_mps=e.v, gnss=self.sensors.gnss(e.x, e.y, e.yaw))
+        return SensorReading(
+            bev=bev,
+            cameras=cams,
+            speed_mps=e.v,
+            gnss=self.sensors.gnss(e.x, e.y, e.yaw),
+        )
 
     def truth(self) -> TruthState:
         actors = self._current_actors()
@@ -570,12 +794,27 @@ class World:
         slots = actors["slots"]
         n_walk = len(self.peds.walkers)
         n_prop = len(self.props)
-        lanes = np.concatenate((tr.lane[slots], np.full(n_walk + n_prop, -1))).astype(np.int32)
-        lane_s = np.concatenate((tr.s[slots], np.zeros(n_walk + n_prop))).astype(np.float32)
-        flags = np.concatenate((tr.flags[slots], np.zeros(n_walk), np.full(n_prop, FLAG_STATIC))).astype(np.uint8)
-        next_lanes = np.concatenate((tr.path[slots, 0], np.full(n_walk + n_prop, -1))).astype(np.int32)
+        lanes = np.concatenate((tr.lane[slots], np.full(n_walk + n_prop, -1))).astype(
+            np.int32
+        )
+        lane_s = np.concatenate((tr.s[slots], np.zeros(n_walk + n_prop))).astype(
+            np.float32
+        )
+        flags = np.concatenate(
+            (tr.flags[slots], np.zeros(n_walk), np.full(n_prop, FLAG_STATIC))
+        ).astype(np.uint8)
+        next_lanes = np.concatenate(
+            (tr.path[slots, 0], np.full(n_walk + n_prop, -1))
+        ).astype(np.int32)
         states = np.column_stack(
-            (actors["x"], actors["y"], actors["yaw"], actors["v"], actors["length"], actors["width"])
+            (
+                actors["x"],
+                actors["y"],
+                actors["yaw"],
+                actors["v"],
+                actors["length"],
+                actors["width"],
+            )
         )[keep].astype(np.float32)
         return TruthState(
             ids=actors["ids"][keep].astype(np.int32),
