@@ -7,9 +7,15 @@ import socket
 from collections.abc import Iterator
 
 import pytest
+from hypothesis import settings
 
 from services.common.bus import Bus
 from services.common.fake_bus import FakeBus, FakeNetwork
+
+
+# property tests explore the same examples on every run: a red CI is reproducible
+settings.register_profile("lead", derandomize=True, deadline=None)
+settings.load_profile("lead")
 
 
 def free_port() -> int:

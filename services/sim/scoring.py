@@ -46,6 +46,9 @@ DEFAULT_HOP_M: float = 1.0
 _DUPLICATE_EPS_M: float = 1e-9
 """Consecutive polyline vertices closer than this are treated as one point."""
 
+MIN_ROUTE_LENGTH_M: float = 1e-6
+"""Routes shorter than this are degenerate and refused."""
+
 TIMEOUT_S_PER_M: float = 0.8  # LB1.0 route_scenario: SECONDS_GIVEN_PER_METERS
 """Simulated seconds granted per metre of dense route."""
 
@@ -267,7 +270,7 @@ class DenseRoute:
         step_len = np.hypot(*np.diff(raw, axis=0).T)
         keep = np.concatenate(([True], step_len > _DUPLICATE_EPS_M))
         verts = raw[keep]
-        if verts.shape[0] < 2:
+        if verts.shape[0] < 2 or step_len.sum() < MIN_ROUTE_LENGTH_M:
             raise ValueError(
                 "route needs at least two distinct points (single point or "
                 "zero-length polyline given)"

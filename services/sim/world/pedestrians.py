@@ -262,6 +262,9 @@ class Pedestrians:
             w.edge, w.forward = e, forward
             w.s = 0.0 if forward else self.edges[e].length
             edge = self.edges[e]
+        if self._vehicle_in_the_way(w, edge, vehicles):
+            w.v = 0.0  # people do not walk into cars
+            return
         step = w.speed_mps * dt
         w.s = min(max(w.s + (step if w.forward else -step), 0.0), edge.length)
         x, y = edge.at(w.s)
@@ -269,6 +272,16 @@ class Pedestrians:
             w.yaw = math.atan2(y - w.y, x - w.x)
         w.x, w.y = x, y
         w.v = w.speed_mps
+
+    @staticmethod
+    def _vehicle_in_the_way(w: Walker, edge: _Edge, vehicles: np.ndarray) -> bool:
+        """A vehicle's centre within 3 m ahead of the walker and within its body."""
+        if len(vehicles) == 0:
+            return False
+        ahead = min(max(w.s + (1.5 if w.forward else -1.5), 0.0), edge.length)
+        x, y = edge.at(ahead)
+        d = np.hypot(vehicles[:, 0] - x, vehicles[:, 1] - y)
+        return bool((d < 2.6).any())
 
     def _choose_next(self, w: Walker) -> tuple[int, bool] | None:
         edge = self.edges[w.edge]

@@ -716,8 +716,29 @@ class _Builder:
             nearest = min(others, key=lambda e: (angle - e[0]) % (2 * math.pi))
             for a2, s2, q in others:
                 if s2 == 1 and abs(float(wrap_angle(a2 - nearest[0]))) < 0.1:
-                    self.walk.append(np.vstack((p, q)))
-                    self.sidewalks.append(self._corner_patch(p, q, junction.centre))
+                    self._corner(p, angle, q, a2, junction.centre)
+
+    def _corner(
+        self, p: np.ndarray, a_p: float, q: np.ndarray, a_q: float, centre: np.ndarray
+    ) -> None:
+        """Join two kerbs of neighbouring roads with a walking path.
+
+        Round the outside of a bend (the corner spans more than half a turn)
+        the straight chord would cut across the carriageway, so the path
+        follows both kerb lines to where they meet instead.
+        """
+        sweep = (a_p - a_q) % (2 * math.pi)
+        points = [p, q]
+        if sweep > math.pi + 0.2:
+            d_p = -np.array([math.cos(a_p), math.sin(a_p)])
+            d_q = -np.array([math.cos(a_q), math.sin(a_q)])
+            m = np.column_stack((d_p, -d_q))
+            if abs(np.linalg.det(m)) > 1e-6:
+                t, _ = np.linalg.solve(m, q - p)
+                points = [p, p + t * d_p, q]
+        for a, b in zip(points[:-1], points[1:], strict=True):
+            self.sidewalks.append(self._corner_patch(a, b, centre))
+        self.walk.append(np.vstack(points))
 
     @staticmethod
     def _corner_patch(p: np.ndarray, q: np.ndarray, centre: np.ndarray) -> np.ndarray:

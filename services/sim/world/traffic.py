@@ -792,14 +792,21 @@ class Traffic:
         self.ego_xy = ego_xy
         still = self.v[drive] < 0.1
         self.still_s[drive] = np.where(still, self.still_s[drive] + dt, 0.0)
+        # standing behind a static obstacle, directly or at the end of a queue
+        # that ends at one (a few links are enough in practice)
         behind_static = still & np.isin(self.blocker[drive], list(self.static_ids))
+        for _ in range(4):
+            waiting_ids = self.aid[drive[behind_static]]
+            grown = behind_static | (still & np.isin(self.blocker[drive], waiting_ids))
+            if (grown == behind_static).all():
+                break
+            behind_static = grown
         self.static_wait_s[drive] = np.where(
             behind_static, self.static_wait_s[drive] + dt, 0.0
         )
-        # a background car stuck behind a static obstacle leaves (turns off the road)
+        # such a car leaves the road (a background one comes back elsewhere)
         for i in drive[self.static_wait_s[drive] > STATIC_WAIT_RESPAWN_S]:
-            if self.background[int(i)]:
-                self._respawn(int(i))
+            self._respawn(int(i))
         for i in drive[self.still_s[drive] > JUNCTION_STUCK_RESPAWN_S]:
             i = int(i)
             if self.blocker[i] == self.ego_id and self._head_on(i):
