@@ -12,7 +12,6 @@ from hypothesis import settings
 from services.common.bus import Bus
 from services.common.fake_bus import FakeBus, FakeNetwork
 
-
 # property tests explore the same examples on every run: a red CI is reproducible
 settings.register_profile("lead", derandomize=True, deadline=None)
 settings.load_profile("lead")

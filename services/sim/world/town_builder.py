@@ -11,6 +11,7 @@ deterministic for a given spec.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -736,7 +737,7 @@ class _Builder:
             if abs(np.linalg.det(m)) > 1e-6:
                 t, _ = np.linalg.solve(m, q - p)
                 points = [p, p + t * d_p, q]
-        for a, b in zip(points[:-1], points[1:], strict=True):
+        for a, b in itertools.pairwise(points):
             self.sidewalks.append(self._corner_patch(a, b, centre))
         self.walk.append(np.vstack(points))
 
