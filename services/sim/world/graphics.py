@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
@@ -126,17 +127,7 @@ def render_town(
     x0, y0, x1, y1 = bounds
     px_per_m = min(px_per_m, max_px / max(x1 - x0, y1 - y0))
     canvas = _Canvas(bounds, px_per_m)
-    for poly in town.sidewalks:
-        canvas.polygon(poly, _SIDEWALK)
-    for junction in town.junctions:
-        canvas.polygon(junction.polygon, _JUNCTION)
-    for lane in town.lanes:
-        pts = lane.centre.points
-        left = offset_polyline(pts, lane.width_m / 2)
-        right = offset_polyline(pts, -lane.width_m / 2)
-        canvas.polygon(
-            np.vstack((left, right[::-1])), _JUNCTION if lane.is_connector else _ASPHALT
-        )
+    _draw_surfaces(canvas, town, _SIDEWALK, _JUNCTION, _ASPHALT)
     for x, y, yaw in town.parking_spots:
         c, s = math.cos(yaw), math.sin(yaw)
         d = np.array([c, s]) * 2.9
@@ -202,6 +193,23 @@ def render_town(
     out.parent.mkdir(parents=True, exist_ok=True)
     canvas.image.save(out)
     return out
+
+
+def _draw_surfaces(
+    canvas: _Canvas, town: Town, sidewalk: Any, junction: Any, asphalt: Any
+) -> None:
+    """Sidewalks, junction areas and lane surfaces, in that order."""
+    for poly in town.sidewalks:
+        canvas.polygon(poly, sidewalk)
+    for j in town.junctions:
+        canvas.polygon(j.polygon, junction)
+    for lane in town.lanes:
+        pts = lane.centre.points
+        left = offset_polyline(pts, lane.width_m / 2)
+        right = offset_polyline(pts, -lane.width_m / 2)
+        canvas.polygon(
+            np.vstack((left, right[::-1])), junction if lane.is_connector else asphalt
+        )
 
 
 def _draw_markings(
@@ -278,15 +286,7 @@ def ground_raster(
     canvas = _Canvas(town.bounds, 1.0 / m_per_px)
     canvas.image = Image.new("L", (canvas.w, canvas.h), GROUND_OFFROAD)
     canvas.draw = ImageDraw.Draw(canvas.image)
-    for poly in town.sidewalks:
-        canvas.polygon(poly, GROUND_SIDEWALK)
-    for junction in town.junctions:
-        canvas.polygon(junction.polygon, GROUND_ASPHALT)
-    for lane in town.lanes:
-        pts = lane.centre.points
-        left = offset_polyline(pts, lane.width_m / 2)
-        right = offset_polyline(pts, -lane.width_m / 2)
-        canvas.polygon(np.vstack((left, right[::-1])), GROUND_ASPHALT)
+    _draw_surfaces(canvas, town, GROUND_SIDEWALK, GROUND_ASPHALT, GROUND_ASPHALT)
     _draw_markings(canvas, town, GROUND_PAINT, GROUND_PAINT, max(0.15, m_per_px))
     _draw_crossings(canvas, town, GROUND_PAINT)
     return np.asarray(canvas.image, dtype=np.uint8)[::-1].copy(), (canvas.x0, canvas.y0)
