@@ -205,11 +205,20 @@ class Pedestrians:
         self, dt: float, t: float, signal_states: np.ndarray, vehicles: np.ndarray
     ) -> None:
         """Advance every walker. ``vehicles`` rows: x, y, yaw, speed."""
-        for w in self.walkers:
+        if len(vehicles) and self.walkers:
+            xy = np.array([[w.x, w.y] for w in self.walkers])
+            d = np.hypot(
+                xy[:, None, 0] - vehicles[None, :, 0],
+                xy[:, None, 1] - vehicles[None, :, 1],
+            )
+            close = d.min(axis=1) < 6.0
+        else:
+            close = np.zeros(len(self.walkers), bool)
+        for w, near in zip(self.walkers, close, strict=True):
             if w.script is not None:
                 self._step_scripted(w, dt, t)
             else:
-                self._step_walker(w, dt, t, signal_states, vehicles)
+                self._step_walker(w, dt, t, signal_states, vehicles, bool(near))
 
     def _step_scripted(self, w: Walker, dt: float, t: float) -> None:
         assert w.script is not None and w.script_s is not None
@@ -231,6 +240,7 @@ class Pedestrians:
         t: float,
         signal_states: np.ndarray,
         vehicles: np.ndarray,
+        near_vehicle: bool = True,
     ) -> None:
         edge = self.edges[w.edge]
         end = edge.length if w.forward else 0.0
@@ -262,7 +272,7 @@ class Pedestrians:
             w.edge, w.forward = e, forward
             w.s = 0.0 if forward else self.edges[e].length
             edge = self.edges[e]
-        if self._vehicle_in_the_way(w, edge, vehicles):
+        if near_vehicle and self._vehicle_in_the_way(w, edge, vehicles):
             w.v = 0.0  # people do not walk into cars
             return
         step = w.speed_mps * dt

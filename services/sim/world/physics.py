@@ -1,11 +1,13 @@
-"""pymunk as the collision index of the world.
+"""pymunk as the collision, trigger and query index of the world.
 
 Vehicles and pedestrians are kinematic bodies whose poses are set from
 the numpy kinematics every tick; buildings and props are static shapes.
 ``space.step`` then reports which footprints began to touch (pymunk 7
 fires ``begin`` for kinematic-kinematic and kinematic-static contacts,
 ``research/sim.md`` §3). Contacts of the ego are infractions; contacts
-between NPCs are counted to show traffic stays collision-free.
+between NPCs are counted to show traffic stays collision-free. Sensor
+shapes mark trigger areas (stop-sign boxes), and point queries tell
+scenarios where there is room to place an actor.
 """
 
 from __future__ import annotations
@@ -14,12 +16,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import pymunk
+import pymunk.batch
 
 from schemas.sim import ActorKind
 
 __all__ = ["Contact", "Physics"]
 
-EGO, VEHICLE, PEDESTRIAN, STATIC = 1, 2, 3, 4
+EGO, VEHICLE, PEDESTRIAN, STATIC, TRIGGER = 1, 2, 3, 4, 5
+TRIGGER_CATEGORY = 0b10
+"""Shape-filter category of trigger areas (left out of space queries)."""
+SOLID = pymunk.ShapeFilter(mask=pymunk.ShapeFilter.ALL_MASKS() ^ TRIGGER_CATEGORY)
 _TYPE_OF_KIND = {
     int(ActorKind.VEHICLE): VEHICLE,
     int(ActorKind.BICYCLE): VEHICLE,
@@ -50,7 +56,7 @@ class Physics:
         """Actor ids of NPC vehicle pairs that touched (diagnostics)."""
         self._bodies: dict[int, tuple[pymunk.Body, pymunk.Shape]] = {}
         self._last_ids: np.ndarray | None = None
-        self._last_pose = np.zeros((0, 3))
+        self._order = np.zeros(0, dtype=np.int64)
         for poly in buildings:
             shape = pymunk.Poly(self.space.static_body, [tuple(p) for p in poly])
             shape.collision_type = STATIC
@@ -60,11 +66,36 @@ class Physics:
         self.space.on_collision(EGO, None, begin=self._ego_begin)
         self.space.on_collision(VEHICLE, VEHICLE, begin=self._npc_begin)
 
+    def add_trigger(self, tag: str, polygon: np.ndarray) -> None:
+        """A sensor area (a stop sign trigger box, say) for :meth:`triggers_at`."""
+        shape = pymunk.Poly(self.space.static_body, [tuple(p) for p in polygon])
+        shape.sensor = True
+        shape.collision_type = TRIGGER
+        shape.filter = pymunk.ShapeFilter(categories=TRIGGER_CATEGORY)
+        shape.tag = tag
+        self.space.add(shape)
+
+    def triggers_at(self, x: float, y: float) -> set[str]:
+        """Tags of the trigger areas containing the point (the Leaderboard tests
+        a vehicle's location, not its whole box)."""
+        hits = self.space.point_query(
+            (x, y), 0.0, pymunk.ShapeFilter(mask=TRIGGER_CATEGORY)
+        )
+        return {
+            hit.shape.tag for hit in hits if hit.shape.sensor and hit.distance <= 0.0
+        }
+
+    def free(self, x: float, y: float, clearance_m: float) -> bool:
+        """Whether no footprint (vehicle, walker, prop, building) is within reach."""
+        return self.space.point_query_nearest((x, y), clearance_m, SOLID) is None
+
     def _ego_begin(
         self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object
     ) -> None:
         a, b = arbiter.shapes
         other = b if a.collision_type == EGO else a
+        if other.sensor:
+            return  # a trigger area, not a collision
         kind = {VEHICLE: "vehicle", PEDESTRIAN: "pedestrian"}.get(
             other.collision_type, "static"
         )
@@ -92,21 +123,14 @@ class Physics:
     ) -> None:
         """Create, move and drop bodies so the space matches these actors.
 
-        Only bodies whose pose changed since the last call are touched
-        (parked cars and props cost nothing per tick).
+        Poses go in through pymunk's batch API (one call for every body,
+        ~16x faster than setting them one by one, ``research/sim.md`` §3).
         """
-        pose = np.column_stack((x, y, yaw))
         same_ids = self._last_ids is not None and np.array_equal(ids, self._last_ids)
         if same_ids:
-            moved = np.flatnonzero(np.any(pose != self._last_pose, axis=1))
-            for k in moved:
-                body = self._bodies[int(ids[k])][0]
-                body.position = (float(x[k]), float(y[k]))
-                body.angle = float(yaw[k])
-            self._last_pose = pose
+            self._set_poses(x, y, yaw)
             return
         self._last_ids = ids.copy()
-        self._last_pose = pose
         seen = set()
         for k in range(len(ids)):
             aid = int(ids[k])
@@ -134,12 +158,34 @@ class Physics:
                 self.space.add(body, shape)
                 entry = (body, shape)
                 self._bodies[aid] = entry
-            body = entry[0]
-            body.position = (float(x[k]), float(y[k]))
-            body.angle = float(yaw[k])
         for aid in [a for a in self._bodies if a not in seen]:
             body, shape = self._bodies.pop(aid)
             self.space.remove(body, shape)
+        # the space keeps its bodies in its own order (removals reorder it):
+        # remember which actor each native slot holds, for batched pose updates
+        buf = pymunk.batch.Buffer()
+        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.BODY_ID, buf)
+        native = np.frombuffer(buf.int_buf(), dtype=np.int64)
+        index_of_body = {self._bodies[int(a)][0].id: k for k, a in enumerate(ids)}
+        # -1: a body that is not an actor (the static body keeps its origin pose)
+        self._order = np.array(
+            [index_of_body.get(int(b), -1) for b in native], dtype=np.int64
+        )
+        self._set_poses(x, y, yaw)
+
+    def _set_poses(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> None:
+        """Write every kinematic body's pose in one batched call."""
+        order = self._order
+        mine = order >= 0
+        rows = np.zeros((len(order), 3))
+        rows[mine] = np.column_stack((yaw[order[mine]], x[order[mine]], y[order[mine]]))
+        buf = pymunk.batch.Buffer()
+        buf.set_float_buf(rows.tobytes())
+        pymunk.batch.set_space_bodies(
+            self.space,
+            pymunk.batch.BodyFields.ANGLE | pymunk.batch.BodyFields.POSITION,
+            buf,
+        )
 
     def step(self, dt: float) -> list[Contact]:
         """Run collision detection; returns the ego's new contacts."""

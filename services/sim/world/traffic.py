@@ -795,7 +795,7 @@ class Traffic:
         # standing behind a static obstacle, directly or at the end of a queue
         # that ends at one (a few links are enough in practice)
         behind_static = still & np.isin(self.blocker[drive], list(self.static_ids))
-        for _ in range(4):
+        for _ in range(4 if behind_static.any() else 0):
             waiting_ids = self.aid[drive[behind_static]]
             grown = behind_static | (still & np.isin(self.blocker[drive], waiting_ids))
             if (grown == behind_static).all():

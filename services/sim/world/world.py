@@ -186,6 +186,8 @@ class World:
         self._update_statics()
         self._populate()
         self.physics = Physics(self.town.buildings)
+        for stop in self.town.stop_signs:
+            self.physics.add_trigger(f"stop-{stop.id}", stop.trigger)
         self._posts = self._post_boxes()
         self._scene_static = self._static_scene()
         self._signals = self._signal_states()
@@ -268,12 +270,9 @@ class World:
         tr.blocked_lanes = blocked
 
     def spot_free(self, lane: int, s: float, clearance_m: float) -> bool:
+        """Whether nothing stands within ``clearance_m`` of a lane position."""
         p = self.town.lanes[lane].position(s)
-        pts = self._all_xy()
-        return (
-            len(pts) == 0
-            or float(np.min(np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1]))) > clearance_m
-        )
+        return self.physics.free(float(p[0]), float(p[1]), clearance_m)
 
     def _all_xy(self) -> np.ndarray:
         parts = [self.traffic.positions(), np.array([[self.ego.x, self.ego.y]])]
@@ -681,8 +680,8 @@ class World:
         for k in near:
             stop = self.town.stop_signs[int(k)]
             if point_in_polygon(probe, stop.trigger).any():
-                inside = bool(point_in_polygon(np.array([[e.x, e.y]]), stop.trigger)[0])
-                return f"stop-{stop.id}", inside
+                tag = f"stop-{stop.id}"
+                return tag, tag in self.physics.triggers_at(e.x, e.y)
         return None, False
 
     def _lane_flags(self) -> tuple[bool, bool]:
