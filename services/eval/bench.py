@@ -7,7 +7,9 @@ Measured here (wall clock, single process, no Zenoh in the loop):
 - ``world_tick_ms``: one world tick with 50 NPC vehicles and 10
   pedestrians on town02 (traffic, pedestrians, collisions, scoring) plus
   every ego sensor (LiDAR BEV, three camera strips, GNSS), with the expert
-  driving (its own time is reported apart as ``expert_ms``).
+  driving (its own time is reported apart as ``expert_ms``). On a shared VM
+  that steals CPU in bursts, ``world_tick_ms_best_block_p50`` (the median
+  of the quietest fifth of the ticks) is the code's own cost.
 """
 
 from __future__ import annotations
@@ -91,7 +93,10 @@ def _world_ms(ticks: int) -> dict[str, float]:
         step.append(t2 - t1)
         sense.append(t3 - t2)
     tick = (np.array(step) + np.array(sense)) * 1e3
+    # a shared VM steals time in bursts: the quietest fifth shows the code's own cost
+    blocks = np.array_split(tick, 5)
     return {
+        "world_tick_ms_best_block_p50": round(float(min(np.median(b) for b in blocks)), 3),
         "world_tick_ms_p50": round(float(np.median(tick)), 3),
         "world_tick_ms_mean": round(float(tick.mean()), 3),
         "world_tick_ms_p95": round(float(np.percentile(tick, 95)), 3),
