@@ -96,7 +96,9 @@ def _world_ms(ticks: int) -> dict[str, float]:
     # a shared VM steals time in bursts: the quietest fifth shows the code's own cost
     blocks = np.array_split(tick, 5)
     return {
-        "world_tick_ms_best_block_p50": round(float(min(np.median(b) for b in blocks)), 3),
+        "world_tick_ms_best_block_p50": round(
+            float(min(np.median(b) for b in blocks)), 3
+        ),
         "world_tick_ms_p50": round(float(np.median(tick)), 3),
         "world_tick_ms_mean": round(float(tick.mean()), 3),
         "world_tick_ms_p95": round(float(np.percentile(tick, 95)), 3),
