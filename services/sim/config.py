@@ -14,26 +14,18 @@ __all__ = ["SimConfig"]
 class SensorSettings(ServiceConfig):
     """Sensor layout and noise (see services/sim/world/sensors.py)."""
 
-    lidar_rays: int = Field(default=360, ge=90, le=4096)
-    lidar_range_m: float = Field(default=40.0, gt=5.0)
-    lidar_noise_m: float = Field(default=0.03, ge=0.0)
-    lidar_dropout: float = Field(default=0.02, ge=0.0, lt=1.0)
-    history_ticks: int = Field(default=10, ge=1, le=100)
-    camera_px: int = Field(default=128, ge=16, le=1024)
-    gnss_noise_m: float = Field(default=0.3, ge=0.0)
-    compass_noise_rad: float = Field(default=0.01, ge=0.0)
+    # defaults come from SensorSpec, the one place they are set
+    lidar_rays: int = Field(default=SensorSpec.lidar_rays, ge=90, le=4096)
+    lidar_range_m: float = Field(default=SensorSpec.lidar_range_m, gt=5.0)
+    lidar_noise_m: float = Field(default=SensorSpec.lidar_noise_m, ge=0.0)
+    lidar_dropout: float = Field(default=SensorSpec.lidar_dropout, ge=0.0, lt=1.0)
+    history_ticks: int = Field(default=SensorSpec.history_ticks, ge=1, le=100)
+    camera_px: int = Field(default=SensorSpec.camera_px, ge=16, le=1024)
+    gnss_noise_m: float = Field(default=SensorSpec.gnss_noise_m, ge=0.0)
+    compass_noise_rad: float = Field(default=SensorSpec.compass_noise_rad, ge=0.0)
 
     def spec(self) -> SensorSpec:
-        return SensorSpec(
-            lidar_rays=self.lidar_rays,
-            lidar_range_m=self.lidar_range_m,
-            lidar_noise_m=self.lidar_noise_m,
-            lidar_dropout=self.lidar_dropout,
-            history_ticks=self.history_ticks,
-            camera_px=self.camera_px,
-            gnss_noise_m=self.gnss_noise_m,
-            compass_noise_rad=self.compass_noise_rad,
-        )
+        return SensorSpec(**self.model_dump())
 
 
 class SimConfig(ServiceConfig):

@@ -356,17 +356,14 @@ class Traffic:
         v = float(self.v[i])
         if runs_red:
             return True
+        # red lights and unserved stop signs were settled by _junction_gates
         group = town.signal_of_lane.get(lane_id)
-        if group is not None:
-            state = signal_states[group]
-            if state == SignalState.RED:
-                return self._deny(i, "red light")
-            if state == SignalState.YELLOW and stop_dist > max(2.0, v * 1.0):
-                return self._deny(i, "yellow light")
-        if lane_id in town.stop_of_lane and (
-            math.isnan(self.stopped_at[i]) or t - self.stopped_at[i] < STOP_SIGN_WAIT_S
+        if (
+            group is not None
+            and signal_states[group] == SignalState.YELLOW
+            and stop_dist > max(2.0, v * 1.0)
         ):
-            return self._deny(i, "stop sign")
+            return self._deny(i, "yellow light")
         # room at the exit and no queue inside
         exit_lane = conn.successors[0]
         for occ in occupancy.get(exit_lane, ()):
@@ -521,7 +518,6 @@ class Traffic:
         v0 = np.where(override, np.minimum(v0, self.speed_override[drive]), v0)
         # junction entries
         v = self.v[drive]
-        stop_gap = np.full(n, np.inf)
         # only cars on a lane that ends at a junction they are about to enter
         nxt = self.path[drive, 0]
         approaching = ~self.table.is_connector[self.lane[drive]] & (nxt >= 0)
@@ -539,7 +535,6 @@ class Traffic:
         use_stop = stop_gap < gap
         gap = np.where(use_stop, stop_gap, gap)
         lead_v = np.where(use_stop, 0.0, lead_v)
-        v = self.v[drive]
         acc = idm_accel(
             v,
             v0,
