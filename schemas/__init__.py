@@ -7,11 +7,21 @@ models (DESIGN §3).
 from schemas.arbiter import ArbiterState, DecisionRecord, Mode
 from schemas.base import Message, Stamped, WireEnum
 from schemas.codec import DecodeError, decode, encode
+from schemas.common import (
+    EGO_ID,
+    ActorFlag,
+    ActorKind,
+    NavCommand,
+    SignalState,
+    VehicleMode,
+)
 from schemas.errors import FailureKind, QueryFailure
 from schemas.llm import (
     AdjacentLane,
     Decision,
     DecisionReply,
+    JunctionRule,
+    LaneSide,
     ReasoningTrace,
     RoadContext,
     SceneQuery,
@@ -20,7 +30,6 @@ from schemas.planner import OBJECT_COLUMNS, Plan
 from schemas.route import RouteFile, RouteSpec, ScenarioSpec, ScenarioType, TrafficSpec
 from schemas.sim import (
     ACTOR_COLUMNS,
-    ActorKind,
     AdminOp,
     AdminReply,
     AdminRequest,
@@ -28,9 +37,9 @@ from schemas.sim import (
     EventKind,
     MapData,
     MapRequest,
-    NavCommand,
+    RoadData,
+    RouteRecord,
     SensorFrame,
-    SignalState,
     SimEvent,
     SimState,
     SimStatus,
@@ -58,8 +67,10 @@ MESSAGES: tuple[type[Message], ...] = (
 
 __all__ = [
     "ACTOR_COLUMNS",
+    "EGO_ID",
     "MESSAGES",
     "OBJECT_COLUMNS",
+    "ActorFlag",
     "ActorKind",
     "AdjacentLane",
     "AdminOp",
@@ -73,6 +84,8 @@ __all__ = [
     "DecodeError",
     "EventKind",
     "FailureKind",
+    "JunctionRule",
+    "LaneSide",
     "MapData",
     "MapRequest",
     "Message",
@@ -82,7 +95,9 @@ __all__ = [
     "QueryFailure",
     "ReasoningTrace",
     "RoadContext",
+    "RoadData",
     "RouteFile",
+    "RouteRecord",
     "RouteSpec",
     "ScenarioSpec",
     "ScenarioType",
@@ -95,6 +110,7 @@ __all__ = [
     "Stamped",
     "TimeMode",
     "TrafficSpec",
+    "VehicleMode",
     "WireEnum",
     "WorldTruth",
     "decode",

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from schemas.base import Stamped, WireEnum
-from schemas.llm import Decision, ReasoningTrace
+from schemas.llm import Decision, ReasoningTrace, SceneQuery
 
 __all__ = ["ArbiterState", "DecisionRecord", "Mode"]
 
@@ -34,6 +34,11 @@ class ArbiterState(Stamped):
     decision_elapsed_s: float = Field(default=0.0, ge=0.0)
     target_speed_mps: float = 0.0
     live_workers: int = Field(default=0, ge=0)
+    active_rule: str = Field(
+        default="", description="safety rule that set this tick's control"
+    )
+    request_id: str = Field(default="", description="outstanding or last query")
+    worker_id: str = Field(default="", description="worker that query went to")
 
 
 class DecisionRecord(Stamped):
@@ -46,7 +51,9 @@ class DecisionRecord(Stamped):
     offered: list[Decision]
     decision: Decision
     reasoning: ReasoningTrace
+    query: SceneQuery | None = Field(default=None, description="what was asked")
     scene_text: str = ""
+    prompt: str = ""
     latency_s: float = Field(ge=0.0, description="wall-clock answer time")
     sim_latency_s: float = Field(ge=0.0, description="sim time until it took effect")
     prompt_tokens: int = Field(default=0, ge=0)

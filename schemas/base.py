@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, GetCoreSchemaHandler
 from pydantic_core import core_schema
 
-__all__ = ["Message", "Stamped", "WireEnum", "deep_equal"]
+__all__ = ["Message", "Stamped", "WireEnum", "WireIntEnum", "deep_equal"]
 
 
 class WireEnum(enum.StrEnum):
@@ -31,6 +31,18 @@ class WireEnum(enum.StrEnum):
     ) -> core_schema.CoreSchema:
         return core_schema.enum_schema(
             cls, list(cls.__members__.values()), sub_type="str", strict=False
+        )
+
+
+class WireIntEnum(enum.IntEnum):
+    """Integer enum that validates from its value even in strict mode."""
+
+    @classmethod
+    def __get_pydantic_core_schema__(
+        cls, source: Any, handler: GetCoreSchemaHandler
+    ) -> core_schema.CoreSchema:
+        return core_schema.enum_schema(
+            cls, list(cls.__members__.values()), sub_type="int", strict=False
         )
 
 

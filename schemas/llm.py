@@ -10,6 +10,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from schemas.base import Message, Stamped, WireEnum
+from schemas.common import NavCommand
 from schemas.ndarray import NDArray
 from schemas.planner import OBJECT_COLUMNS
 
@@ -17,6 +18,8 @@ __all__ = [
     "AdjacentLane",
     "Decision",
     "DecisionReply",
+    "JunctionRule",
+    "LaneSide",
     "ReasoningTrace",
     "RoadContext",
     "SceneQuery",
@@ -37,12 +40,28 @@ class Decision(WireEnum):
     STOP = "STOP"
 
 
+class LaneSide(WireEnum):
+    """Side of the ego's lane."""
+
+    LEFT = "left"
+    RIGHT = "right"
+
+
+class JunctionRule(WireEnum):
+    """How right of way is given at the junction the ego is in or approaches."""
+
+    SIGNAL = "signal"  # traffic lights
+    STOP = "stop"  # the ego has a stop sign
+    PRIORITY = "priority"  # priority rules: yield to the major road, or have it
+    NONE = "none"  # no junction ahead
+
+
 class AdjacentLane(Message):
     """A lane beside the ego's, from the HD map."""
 
     SCHEMA = "AdjacentLane"
 
-    side: str = Field(pattern="^(left|right)$")
+    side: LaneSide
     offset: int = Field(ge=1, description="1 = next lane, 2 = the one after")
     same_direction: bool
     crossable: bool = Field(description="marking allows crossing (not solid)")
@@ -78,6 +97,24 @@ class SceneQuery(Stamped):
     stop_sign_prob: float = Field(ge=0.0, le=1.0)
     junction_prob: float = Field(ge=0.0, le=1.0)
     road: RoadContext
+    lane_index: int = Field(default=0, ge=0, description="0 = rightmost lane")
+    lane_count: int = Field(default=1, ge=1, description="lanes of the ego's direction")
+    lane_width_m: float = Field(default=3.5, gt=0.0)
+    lateral_offset_m: float = Field(
+        default=0.0, description="ego centre from its lane centre, left positive [m]"
+    )
+    next_command: NavCommand = Field(
+        default=NavCommand.LANE_FOLLOW, description="next navigation command"
+    )
+    next_command_distance_m: float = Field(
+        default=0.0, ge=0.0, description="distance to where it applies [m]"
+    )
+    junction_rule: JunctionRule = JunctionRule.NONE
+    holder_index: int = Field(
+        default=-1,
+        ge=-1,
+        description="row of objects that holds the ego in its stop, -1 if none",
+    )
     deadline_s: float = Field(gt=0.0, description="wall-clock budget for the answer")
 
 
@@ -109,3 +146,4 @@ class DecisionReply(Message):
     completion_tokens: int = Field(default=0, ge=0)
     cache_hit: bool = False
     scene_text: str = ""
+    prompt: str = Field(default="", description="the full prompt sent, if any")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from schemas.base import Stamped
+from schemas.common import NavCommand
 from schemas.ndarray import NDArray
 
 __all__ = ["OBJECT_COLUMNS", "Plan"]
@@ -17,8 +18,11 @@ OBJECT_COLUMNS: tuple[str, ...] = (
     "length_m",
     "width_m",
     "score",
+    "kind",
 )
-"""Columns of a detected-object row, ego frame (x forward, y left)."""
+"""Columns of a detected-object row, ego frame (x forward, y left); ``kind``
+is the participant class as an :class:`~schemas.common.ActorKind` code and
+``score`` the detection confidence in [0, 1]."""
 
 
 class Plan(Stamped):
@@ -27,7 +31,10 @@ class Plan(Stamped):
     SCHEMA = "Plan"
 
     waypoints_m: NDArray("float32", (None, 2)) = Field(
-        description="future ego positions at 0.5 s spacing, ego frame"
+        description="future ego positions every waypoint_dt_s, ego frame"
+    )
+    waypoint_dt_s: float = Field(
+        default=0.5, gt=0.0, description="time between two waypoints [s]"
     )
     objects: NDArray("float32", (None, len(OBJECT_COLUMNS))) = Field(
         description="detected participants, columns OBJECT_COLUMNS"
@@ -39,6 +46,6 @@ class Plan(Stamped):
     target_xy_m: list[float] = Field(
         min_length=2, max_length=2, description="route target point, ego frame"
     )
-    command: int = Field(description="NavCommand code in force")
+    command: NavCommand = Field(description="navigation command in force")
     inference_ms: float = Field(ge=0.0)
     model_id: str = ""

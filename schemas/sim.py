@@ -7,18 +7,27 @@ bulk data; their columns are named by the ``*_COLUMNS`` constants.
 
 from __future__ import annotations
 
-import enum
 from typing import Any
 
 from pydantic import Field
 
 from schemas.arbiter import Mode
 from schemas.base import Message, Stamped, WireEnum
+from schemas.common import (
+    EGO_ID,
+    ActorFlag,
+    ActorKind,
+    NavCommand,
+    SignalState,
+    VehicleMode,
+)
 from schemas.ndarray import NDArray
 from schemas.route import RouteSpec
 
 __all__ = [
     "ACTOR_COLUMNS",
+    "EGO_ID",
+    "ActorFlag",
     "ActorKind",
     "AdminOp",
     "AdminReply",
@@ -35,6 +44,10 @@ __all__ = [
     "MapRequest",
     "NavCommand",
     "PolygonData",
+    "RoadData",
+    "RouteMeta",
+    "RouteRecord",
+    "RouteScores",
     "SensorFrame",
     "SignalGroupData",
     "SignalState",
@@ -44,37 +57,9 @@ __all__ = [
     "StopSignData",
     "TimeMode",
     "TurnKind",
+    "VehicleMode",
     "WorldTruth",
 ]
-
-
-class NavCommand(enum.IntEnum):
-    """Navigation command of a route point (CARLA ``RoadOption`` codes)."""
-
-    LEFT = 1
-    RIGHT = 2
-    STRAIGHT = 3
-    LANE_FOLLOW = 4
-    CHANGE_LANE_LEFT = 5
-    CHANGE_LANE_RIGHT = 6
-
-
-class ActorKind(enum.IntEnum):
-    """Kind code of an actor row in :class:`WorldTruth`."""
-
-    VEHICLE = 1
-    PEDESTRIAN = 2
-    BICYCLE = 3
-    STATIC = 4
-
-
-class SignalState(enum.IntEnum):
-    """Lamp state code of a signal group."""
-
-    OFF = 0
-    GREEN = 1
-    YELLOW = 2
-    RED = 3
 
 
 ACTOR_COLUMNS: tuple[str, ...] = (
@@ -149,7 +134,9 @@ class WorldTruth(Stamped):
     route_id: str
     ego: EgoTruth
     actor_ids: NDArray("int32", (None,))
-    actor_kinds: NDArray("uint8", (None,)) = Field(description="ActorKind codes")
+    actor_kinds: NDArray("uint8", (None,)) = Field(
+        description="participant class of each actor, ActorKind codes"
+    )
     actor_states: NDArray("float32", (None, len(ACTOR_COLUMNS))) = Field(
         description="one row per actor, columns ACTOR_COLUMNS"
     )
@@ -163,8 +150,9 @@ class WorldTruth(Stamped):
         description="lane each vehicle takes next (its junction connector), -1 if none"
     )
     actor_flags: NDArray("uint8", (None,)) = Field(
-        description="bit set: 1 static (parked, broken down, prop), 2 hazard lights, "
-        "4 ignores signals, 8 holds right of way into its next junction"
+        description="ActorFlag bits: 1 static (parked, broken down, prop), "
+        "2 hazard lights, 4 ignores signals, 8 holds right of way into its next "
+        "junction, 16 scripted to keep its lane"
     )
     signal_states: NDArray("uint8", (None,)) = Field(
         description="SignalState code per signal group, indexed by group id"
@@ -188,6 +176,15 @@ class ControlCommand(Stamped):
     brake: float = Field(ge=0.0, le=1.0)
     source: str = Field(default="", max_length=64)
     mode: Mode | None = Field(default=None, description="arbiter mode, if any")
+    defer_s: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=120.0,
+        description="lockstep only: the agent declares that it holds this tick's "
+        "command while it waits for the slow system, for at most this many wall "
+        "seconds; the sim keeps waiting (without counting a late control) for a "
+        "command of the same tick with defer_s = 0, whose pedals it then applies",
+    )
 
 
 class EventKind(WireEnum):
@@ -272,6 +269,23 @@ class LaneData(Message):
         default=None, description="where to stop before the junction at the lane end"
     )
     curve_speed_mps: float = Field(default=99.0, gt=0.0)
+
+
+class RoadData(Message):
+    """A road between two graph nodes and its lanes in each direction."""
+
+    SCHEMA = "RoadData"
+
+    id: int = Field(ge=0)
+    a: str = Field(description="node at the start of the centre line")
+    b: str = Field(description="node at its end")
+    centre_m: NDArray("float32", (None, 2))
+    forward: list[int] = Field(description="lane ids from a to b, rightmost first")
+    backward: list[int] = Field(description="lane ids from b to a, rightmost first")
+    kind: str = Field(max_length=32, description="rural, urban, boulevard, highway ...")
+    half_width_m: float = Field(ge=0.0)
+    sidewalk: bool = False
+    parking: bool = False
 
 
 class JunctionData(Message):
@@ -368,6 +382,7 @@ class MapData(Message):
         min_length=4, max_length=4, description="min_x, min_y, max_x, max_y"
     )
     lanes: list[LaneData]
+    roads: list[RoadData]
     junctions: list[JunctionData]
     signal_groups: list[SignalGroupData]
     stop_signs: list[StopSignData]
@@ -428,6 +443,54 @@ class SimStatus(Message):
     route_progress_pct: float = 0.0
     time_mode: TimeMode = TimeMode.LOCKSTEP
     end_status: str = ""
+    route_length_m: float = Field(
+        default=0.0, ge=0.0, description="dense length of the loaded route"
+    )
+    route_timeout_s: float = Field(
+        default=0.0,
+        ge=0.0,
+        description="Leaderboard 1.0 sim-time budget of the loaded route",
+    )
+
+
+class RouteScores(Message):
+    """The three scores of a route (Leaderboard 1.0 ``scores``)."""
+
+    SCHEMA = "RouteScores"
+
+    score_route: float = Field(ge=0.0, le=100.0, description="route completion [%]")
+    score_penalty: float = Field(ge=0.0, le=1.0, description="infraction penalty")
+    score_composed: float = Field(ge=0.0, le=100.0, description="driving score")
+
+
+class RouteMeta(Message):
+    """Leaderboard 1.0 ``meta`` of a route record."""
+
+    SCHEMA = "RouteMeta"
+
+    route_length: float = Field(ge=0.0, description="dense route length [m]")
+    duration_game: float = Field(ge=0.0, description="sim time driven [s]")
+    duration_system: float = Field(ge=0.0, description="wall time taken [s]")
+
+
+class RouteRecord(Message):
+    """One route's result in the Leaderboard 1.0 record shape, plus ``lead``.
+
+    ``infractions`` maps each Leaderboard record key (``collisions_vehicle``,
+    ``red_light``, ...) to the messages of its events. ``lead`` holds this
+    stack's own per-route figures (traversal time, infractions per km, late
+    controls, time per arbiter mode, trace, decisions ...).
+    """
+
+    SCHEMA = "RouteRecord"
+
+    index: int = Field(ge=0, description="position of the route in its file")
+    route_id: str
+    status: str
+    infractions: dict[str, list[str]]
+    scores: RouteScores
+    meta: RouteMeta
+    lead: dict[str, Any] = Field(default_factory=dict)
 
 
 class AdminReply(Message):
@@ -438,6 +501,6 @@ class AdminReply(Message):
     ok: bool
     message: str = ""
     status: SimStatus
-    record: dict[str, Any] | None = Field(
-        default=None, description="Leaderboard route record, for results"
+    record: RouteRecord | None = Field(
+        default=None, description="the route's record, for results"
     )

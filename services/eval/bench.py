@@ -65,6 +65,7 @@ def _codec_us(repeats: int) -> float:
 
 def _world_ms(ticks: int) -> dict[str, float]:
     from schemas.route import RouteSpec, TrafficSpec
+    from services.driving import map_codec
     from services.sim import adapters
     from services.sim.expert import Expert
     from services.sim.world.world import World
@@ -76,7 +77,7 @@ def _world_ms(ticks: int) -> dict[str, float]:
         traffic=TrafficSpec(vehicles=50, pedestrians=10),
     )
     world = World(spec, seed=3)
-    expert = Expert(adapters.town_from_map(adapters.map_data(world.town)))
+    expert = Expert(map_codec.town_from_map(map_codec.map_data(world.town)))
     for _ in range(100):
         world.step(expert.act(adapters.world_truth(world, world.truth())))
         world.read_sensors()

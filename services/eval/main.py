@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
                     index, route = work.get_nowait()
                 except queue.Empty:
                     return
-                from services.sim.world.route import plan_route
+                from services.driving.route import plan_route
                 from services.sim.world.towns import load_town
 
                 length = plan_route(

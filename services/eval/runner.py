@@ -97,8 +97,8 @@ def drive_route(
             time.sleep(POLL_S)
         result = _admin(bus, AdminOp.RESULTS)
         record = (
-            result.record
-            if result.ok and result.record
+            result.record.model_dump(mode="python")
+            if result.ok and result.record is not None
             else _failed_record(route, index, "Failed - Simulation crashed")
         )
     except QueryError as exc:

@@ -28,18 +28,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.sim import ActorKind, SignalState, TurnKind, WorldTruth
-from services.sim.world.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
-from services.sim.world.geometry import cumulative_length
-from services.sim.world.kinematics import (
+from services.driving.control import pedals_for_accel
+from services.driving.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
+from services.driving.geometry import cumulative_length
+from services.driving.kinematics import (
     EGO_WHEELBASE_M,
     EgoParams,
     idm_accel,
     pure_pursuit_steer,
     time_to_cover,
 )
-from services.sim.world.lanes import LaneTable
-from services.sim.world.road import Town
-from services.sim.world.route import dense_path, pieces_from_lanes
+from services.driving.lane_table import LaneTable
+from services.driving.road import Town
+from services.driving.route import dense_path, pieces_from_lanes
 from services.sim.world.traffic import FLAG_GRANTED, FLAG_STATIC
 from services.sim.world.world import Control
 
@@ -245,17 +246,8 @@ class Expert:
 
     @staticmethod
     def _actuate(acc: float, v: float, steer: float) -> Control:
-        p = EgoParams
-        if acc >= 0.0:
-            need = acc + p.drag_per_mps * v
-            power = p.max_accel_mps2 * max(1e-3, 1.0 - v / p.top_speed_mps)
-            return Control(
-                steer=steer, throttle=float(np.clip(need / power, 0.0, 1.0)), brake=0.0
-            )
-        brake = float(np.clip((-acc - p.drag_per_mps * v) / p.max_brake_mps2, 0.0, 1.0))
-        if v < 0.3:
-            brake = max(brake, 0.6)
-        return Control(steer=steer, throttle=0.0, brake=brake)
+        pedals = pedals_for_accel(acc, v)
+        return Control(steer=steer, throttle=pedals.throttle, brake=pedals.brake)
 
     # -- perception from truth -------------------------------------------------
     def _footprints(self, truth: WorldTruth) -> Footprints:

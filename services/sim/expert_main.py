@@ -21,7 +21,7 @@ from services.common.cli import (
 )
 from services.common.errors import QueryError
 from services.common.log import get_logger
-from services.sim.adapters import town_from_map
+from services.driving.map_codec import town_from_map
 from services.sim.expert import Expert
 
 __all__ = ["ExpertAgent", "main"]

@@ -50,9 +50,9 @@ def _serve(args: argparse.Namespace, shutdown: Shutdown) -> int:
 
 
 def _render(args: argparse.Namespace) -> int:
+    from services.driving.route import RouteError, plan_route
     from services.sim.routes_file import RouteFileError, load_routes
     from services.sim.world.graphics import render_town
-    from services.sim.world.route import RouteError, plan_route
     from services.sim.world.towns import load_town
 
     route = None

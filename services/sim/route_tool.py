@@ -20,8 +20,8 @@ import yaml
 
 from schemas.route import RouteSpec, ScenarioSpec, ScenarioType, TrafficSpec
 from schemas.sim import JunctionControl, TurnKind
-from services.sim.world.road import Town
-from services.sim.world.route import PlannedRoute, RouteError, plan_route
+from services.driving.road import Town
+from services.driving.route import PlannedRoute, RouteError, plan_route
 from services.sim.world.towns import load_town
 
 __all__ = ["generate", "main"]

@@ -54,7 +54,7 @@ def load_routes(path: Path | str) -> RouteFile:
 
 def check_routes(routes: RouteFile, path: Path | str) -> None:
     """Lay every route onto its town (unknown nodes, impossible turns ...)."""
-    from services.sim.world.route import RouteError, plan_route
+    from services.driving.route import RouteError, plan_route
     from services.sim.world.towns import load_town
 
     for route in routes.routes:

@@ -23,6 +23,7 @@ from schemas.sim import (
     EventKind,
     MapData,
     MapRequest,
+    RouteRecord,
     SimEvent,
     SimState,
     SimStatus,
@@ -31,9 +32,11 @@ from schemas.sim import (
 from schemas.topics import ADMIN, CONTROL, EVENTS, MAP, SENSORS, TRUTH
 from services.common.bus import Bus
 from services.common.log import get_logger
+from services.driving import map_codec
+from services.driving.route import RouteError
 from services.sim import adapters
 from services.sim.config import SimConfig
-from services.sim.world.route import RouteError
+from services.sim.scoring import route_timeout_s
 from services.sim.world.world import Control, World
 
 __all__ = ["SimService"]
@@ -82,12 +85,19 @@ class SimService:
                 end_status=(self.record or {}).get("status", "")
                 if self.state is SimState.ENDED
                 else "",
+                route_length_m=w.route.length_m if w else 0.0,
+                route_timeout_s=route_timeout_s(w.route.length_m) if w else 0.0,
             )
 
     def _reply(
         self, ok: bool, message: str = "", record: dict[str, Any] | None = None
     ) -> AdminReply:
-        return AdminReply(ok=ok, message=message, status=self.status(), record=record)
+        return AdminReply(
+            ok=ok,
+            message=message,
+            status=self.status(),
+            record=None if record is None else RouteRecord.model_validate(record),
+        )
 
     def handle_admin(self, request: AdminRequest) -> AdminReply:
         op = request.op
@@ -116,7 +126,7 @@ class SimService:
             town = self.world.town
             cached = self._maps.get(town.name)
             if cached is None:
-                cached = adapters.map_data(town)
+                cached = map_codec.map_data(town)
                 self._maps[town.name] = cached
             return cached
 

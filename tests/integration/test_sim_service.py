@@ -89,11 +89,11 @@ def test_expert_drives_a_route_in_lockstep_despite_garbage_controls(stack) -> No
         for thread in threads:
             thread.join(5.0)
         service.close()
-    assert record["status"] == "Completed"
-    assert record["scores"]["score_route"] == 100.0
-    assert record["lead"]["malformed_controls"] > 0
-    assert record["lead"]["late_controls"] == 0
-    assert record["lead"]["mode_time_s"]["expert"] > 5.0
+    assert record.status == "Completed"
+    assert record.scores.score_route == 100.0
+    assert record.lead["malformed_controls"] > 0
+    assert record.lead["late_controls"] == 0
+    assert record.lead["mode_time_s"]["expert"] > 5.0
 
 
 def test_silent_agent_gets_late_controls_and_the_route_ends(stack) -> None:
@@ -111,8 +111,8 @@ def test_silent_agent_gets_late_controls_and_the_route_ends(stack) -> None:
         record = admin(eval_bus, AdminOp.RESULTS).record
     finally:
         service.close()
-    assert record["status"] == "Failed - Agent stopped answering"
-    assert record["lead"]["late_controls"] == 20
+    assert record.status == "Failed - Agent stopped answering"
+    assert record.lead["late_controls"] == 20
 
 
 def test_realtime_watchdog_brakes_without_commands(stack) -> None:
@@ -133,8 +133,8 @@ def test_realtime_watchdog_brakes_without_commands(stack) -> None:
         record = admin(eval_bus, AdminOp.RESULTS).record
     finally:
         service.close()
-    assert record["lead"]["watchdog_brakes"] >= 10
-    assert record["status"].startswith("Failed")
+    assert record.lead["watchdog_brakes"] >= 10
+    assert record.status.startswith("Failed")
 
 
 def test_map_and_admin_errors(stack) -> None:

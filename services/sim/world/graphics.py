@@ -17,8 +17,8 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from schemas.sim import LaneMarking, SignalState
-from services.sim.world.geometry import offset_polyline
-from services.sim.world.road import Town
+from services.driving.geometry import offset_polyline
+from services.driving.road import Town
 
 __all__ = ["MODE_COLOURS", "ground_raster", "render_town"]
 

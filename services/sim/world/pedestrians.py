@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.sim import ActorKind, SignalState
-from services.sim.world.geometry import cumulative_length
-from services.sim.world.road import Town
+from services.driving.geometry import cumulative_length
+from services.driving.road import Town
 
 __all__ = ["Pedestrians", "Walker"]
 

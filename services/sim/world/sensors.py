@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from schemas.sim import SignalState
+from services.driving.road import Town
 from services.sim.world.graphics import ground_raster
-from services.sim.world.road import Town
 
 __all__ = ["CameraImage", "Scene", "SensorRig", "SensorSpec"]
 

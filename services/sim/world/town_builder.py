@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.sim import JunctionControl, LaneMarking, TurnKind
-from services.sim.world.geometry import (
+from services.driving.geometry import (
     Polyline,
     bezier,
     catmull_rom,
@@ -27,7 +27,7 @@ from services.sim.world.geometry import (
     point_in_polygon,
     wrap_angle,
 )
-from services.sim.world.road import (
+from services.driving.road import (
     Conflict,
     Crosswalk,
     Junction,
@@ -831,7 +831,7 @@ class _Builder:
         return True
 
     def build(self) -> Town:
-        from services.sim.world.road import LaneIndex
+        from services.driving.road import LaneIndex
 
         self.layout_roads()
         self.junction_radii()

@@ -20,7 +20,7 @@ import numpy as np
 
 from schemas.sim import JunctionControl as J
 from schemas.sim import LaneMarking
-from services.sim.world.road import Town
+from services.driving.road import Town
 from services.sim.world.town_builder import NodeSpec, RoadSpec, TownSpec, build_town
 
 __all__ = ["NAMED_TOWNS", "load_town", "procedural_spec", "town_spec"]

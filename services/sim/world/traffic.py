@@ -22,16 +22,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from schemas.sim import ActorKind, JunctionControl, SignalState, TurnKind
-from services.sim.world.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
-from services.sim.world.geometry import wrap_angle
-from services.sim.world.kinematics import (
+from services.driving.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
+from services.driving.geometry import wrap_angle
+from services.driving.kinematics import (
     bicycle_step,
     idm_accel,
     pure_pursuit_steer,
     time_to_cover,
 )
-from services.sim.world.lanes import LaneTable
-from services.sim.world.road import Town
+from services.driving.lane_table import LaneTable
+from services.driving.road import Town
 
 __all__ = [
     "FLAG_GRANTED",

@@ -15,26 +15,26 @@ import numpy as np
 
 from schemas.route import RouteSpec
 from schemas.sim import ActorKind, SignalState
-from services.sim.scoring import (
-    DenseRoute,
-    RouteScorer,
-    TickSample,
-    tail_crosses_stop_line,
-)
-from services.sim.world.corridor import footprints
-from services.sim.world.geometry import box_corners, point_in_polygon, wrap_angle
-from services.sim.world.kinematics import (
+from services.driving.corridor import footprints
+from services.driving.geometry import box_corners, point_in_polygon, wrap_angle
+from services.driving.kinematics import (
     EGO_LENGTH_M,
     EGO_WHEELBASE_M,
     EGO_WIDTH_M,
     EgoParams,
     bicycle_step,
 )
-from services.sim.world.lanes import LaneTable
+from services.driving.lane_table import LaneTable
+from services.driving.road import Town
+from services.driving.route import PlannedRoute, plan_route
+from services.sim.scoring import (
+    DenseRoute,
+    RouteScorer,
+    TickSample,
+    tail_crosses_stop_line,
+)
 from services.sim.world.pedestrians import Pedestrians, Walker
 from services.sim.world.physics import Physics
-from services.sim.world.road import Town
-from services.sim.world.route import PlannedRoute, plan_route
 from services.sim.world.scenarios import Scenario, build_scenario
 from services.sim.world.sensors import Scene, SensorRig, SensorSpec
 from services.sim.world.towns import load_town

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.sim.world.kinematics import (
+from services.driving.kinematics import (
     bicycle_step,
     idm_accel,
     pure_pursuit_steer,

@@ -9,8 +9,8 @@ import pytest
 
 from schemas.route import RouteSpec, ScenarioType
 from schemas.sim import NavCommand
+from services.driving.route import RouteError, plan_route
 from services.sim.routes_file import RouteFileError, check_routes, load_routes
-from services.sim.world.route import RouteError, plan_route
 from services.sim.world.towns import load_town
 
 ROUTES = Path(__file__).resolve().parents[3] / "routes"

@@ -10,7 +10,7 @@ import pytest
 
 from schemas import MapData, decode, encode
 from schemas.sim import JunctionControl, TurnKind
-from services.sim.adapters import map_data, town_from_map
+from services.driving.map_codec import map_data, town_from_map
 from services.sim.world.graphics import render_town
 from services.sim.world.towns import NAMED_TOWNS, load_town
 

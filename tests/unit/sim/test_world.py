@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from schemas.route import RouteSpec, ScenarioSpec, ScenarioType, TrafficSpec
-from services.sim.world.kinematics import EGO_WHEELBASE_M, EgoParams, pure_pursuit_steer
+from services.driving.kinematics import EGO_WHEELBASE_M, EgoParams, pure_pursuit_steer
 from services.sim.world.world import Control, World
 
 NO_TRAFFIC = TrafficSpec(vehicles=0, pedestrians=0, parked=0)
@@ -249,6 +249,7 @@ def test_sensor_frame_and_truth_have_the_documented_shapes() -> None:
 @pytest.mark.slow
 def test_expert_route_records_repeat_exactly_for_a_seed() -> None:
     """Lockstep runs are bit-for-bit repeatable: same seed, same record."""
+    from services.driving import map_codec
     from services.sim import adapters
     from services.sim.expert import Expert
 
@@ -263,7 +264,7 @@ def test_expert_route_records_repeat_exactly_for_a_seed() -> None:
 
     def record(seed: int) -> dict:
         world = World(spec, seed=seed)
-        expert = Expert(adapters.town_from_map(adapters.map_data(world.town)))
+        expert = Expert(map_codec.town_from_map(map_codec.map_data(world.town)))
         while world.ended is None and world.t < 120.0:
             world.step(expert.act(adapters.world_truth(world, world.truth())))
         result = world.scorer.finish(duration_system_s=0.0)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.sim.world.road import Town
+from services.driving.road import Town
 
 __all__ = ["LaneTable"]
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.sim import JunctionControl, LaneMarking, SignalState, TurnKind
-from services.sim.world.geometry import Polyline, segment_distance, wrap_angle
+from services.driving.geometry import Polyline, segment_distance, wrap_angle
 
 __all__ = [
     "Conflict",

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from services.sim.world.geometry import wrap_angle
+from services.driving.geometry import wrap_angle
 
 __all__ = [
     "EGO_LENGTH_M",

@@ -19,8 +19,8 @@ import numpy as np
 
 from schemas.route import RouteSpec
 from schemas.sim import NavCommand, TurnKind
-from services.sim.world.geometry import cumulative_length, resample
-from services.sim.world.road import Town
+from services.driving.geometry import cumulative_length, resample
+from services.driving.road import Town
 
 __all__ = ["PlannedRoute", "RouteError", "plan_route"]
 
