@@ -42,6 +42,13 @@ class Plan(Stamped):
     red_light_prob: float = Field(ge=0.0, le=1.0)
     stop_sign_prob: float = Field(ge=0.0, le=1.0)
     junction_prob: float = Field(ge=0.0, le=1.0)
+    stop_line_m: float | None = Field(
+        default=None,
+        ge=0.0,
+        description="predicted distance from the ego's front bumper, along its "
+        "route, to the stop line of the next junction entry, when one is within "
+        "40 m (where to stop for a red light or a stop sign)",
+    )
     speed_mps: float = Field(ge=0.0, description="ego speed the plan was made at")
     target_xy_m: list[float] = Field(
         min_length=2, max_length=2, description="route target point, ego frame"
