@@ -37,6 +37,12 @@ class SimConfig(ServiceConfig):
         gt=0.0,
         description="lockstep: wall time to wait for ControlCommand(k)",
     )
+    max_defer_s: float = Field(
+        default=60.0,
+        gt=0.0,
+        le=120.0,
+        description="lockstep: longest declared wait for an agent's slow system",
+    )
     max_late_in_a_row: int = Field(
         default=50,
         ge=1,

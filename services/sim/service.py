@@ -29,7 +29,7 @@ from schemas.sim import (
     SimStatus,
     TimeMode,
 )
-from schemas.topics import ADMIN, CONTROL, EVENTS, MAP, SENSORS, TRUTH
+from schemas.topics import ADMIN, CONTROL, DECISIONS, EVENTS, MAP, SENSORS, TRUTH
 from services.common.bus import Bus
 from services.common.log import get_logger
 from services.driving import map_codec
@@ -65,6 +65,7 @@ class SimService:
         self.truth_pub = bus.publisher(TRUTH)
         self.events_pub = bus.publisher(EVENTS)
         self.control_sub = bus.subscribe(CONTROL, on_message=self._on_control)
+        self.decisions_sub = bus.subscribe(DECISIONS)
         bus.serve(ADMIN, self.handle_admin, workers=2)
         bus.serve(MAP, self.handle_map, workers=1)
 
@@ -142,7 +143,12 @@ class SimService:
             self.state = SimState.LOADED
             self.time_mode = time_mode
             self.record = None
-            self._counters = {"late_controls": 0, "watchdog_brakes": 0}
+            self._counters: dict[str, float] = {
+                "late_controls": 0,
+                "watchdog_brakes": 0,
+                "slow_waits": 0,
+                "slow_wait_s": 0.0,
+            }
             self._mode_time: dict[str, float] = {}
             self._trace: list[list[float | str]] = []
             self._started = time.monotonic()
@@ -207,17 +213,37 @@ class SimService:
         )
 
     def _wait_control(self, tick: int, timeout_s: float) -> ControlCommand | None:
+        """ControlCommand(tick) within ``timeout_s`` of wall time, or None.
+
+        A command of this tick with ``defer_s > 0`` declares that the agent
+        waits for its slow system (DESIGN §4): the wait is extended to
+        ``defer_s`` from then (at most ``max_defer_s``), counted apart as a
+        slow wait, and the command of the same tick with ``defer_s = 0``
+        that follows is the one applied.
+        """
         deadline = time.monotonic() + timeout_s
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            command = self.control_sub.recv(remaining)
-            if command is None:
-                return None
-            if command.tick == tick:
-                return command
-            # older ticks are stale answers; ignore them
+        declared_at: float | None = None
+        try:
+            while True:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                command = self.control_sub.recv(remaining)
+                if command is None:
+                    return None
+                if command.tick != tick:
+                    continue  # older ticks are stale answers; ignore them
+                if command.defer_s <= 0.0:
+                    return command
+                now = time.monotonic()
+                if declared_at is None:
+                    declared_at = now
+                    self._counters["slow_waits"] += 1
+                bound = min(command.defer_s, self.config.max_defer_s)
+                deadline = max(deadline, now + bound)
+        finally:
+            if declared_at is not None:
+                self._counters["slow_wait_s"] += time.monotonic() - declared_at
 
     def _run(self) -> None:
         world = self.world
@@ -232,6 +258,7 @@ class SimService:
                 break
             time.sleep(0.05)
         self.control_sub.drain()
+        self.decisions_sub.drain()
         self._event(world, EventKind.ROUTE_STARTED, f"{world.spec.id} started")
         try:
             if self.time_mode is TimeMode.LOCKSTEP:
@@ -313,12 +340,22 @@ class SimService:
         for event in world.step(control):
             self.events_pub.put(adapters.sim_event(world, event))
 
+    def _decisions(self) -> list[dict[str, Any]]:
+        """The slow-system consultations of this route, last record of each."""
+        latest: dict[str, dict[str, Any]] = {}
+        for record in self.decisions_sub.drain():
+            latest[record.request_id] = record.model_dump(mode="json")
+        return list(latest.values())
+
     def _finish(self, failure: str | None) -> None:
         world = self.world
         assert world is not None
         extra = {
             "late_controls": self._counters["late_controls"],
             "watchdog_brakes": self._counters["watchdog_brakes"],
+            "slow_waits": int(self._counters["slow_waits"]),
+            "slow_wait_s": round(self._counters["slow_wait_s"], 3),
+            "decisions": self._decisions(),
             "malformed_controls": self.control_sub.malformed - self._malformed_at_start,
             "mode_time_s": {k: round(v, 2) for k, v in self._mode_time.items()},
             "ticks": world.tick,

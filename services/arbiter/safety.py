@@ -1,0 +1,426 @@
+"""The fast safety controller: the E2E plan to steering, throttle and brake.
+
+Named rules in the InterFuser manner (``research/leaderboard.md`` §3.1),
+each a small pure function of one tick's :class:`Scene` that may return a
+:class:`Constraint` (an acceleration it allows at most). They are
+evaluated in this order, and the lowest acceleration wins; on a tie the
+earlier rule is the one reported:
+
+1. ``emergency_gap`` — something is (now) within the minimum safe distance
+   ahead on the path, max(``min_gap_m``, speed x ``reaction_s``): full brake.
+2. ``predicted_collision`` — a moving object's footprint, predicted at
+   constant velocity 0.5-2 s ahead, lies on the path where the car could
+   be by then: brake so as to stop before it (full brake when too close).
+3. ``red_light`` / ``red_light_brake`` — the planner's red-light
+   probability is above ``red_light_threshold``: stop at its predicted
+   stop line with IDM on the line, or brake when no line is given. A line
+   nearer than the stopping distance at ``too_late_decel_mps2`` is crossed.
+4. ``stop_sign`` / ``stop_sign_wait`` — the stop-sign probability is above
+   its threshold: stop fully at the line, stand ``stop_hold_s``, then go,
+   and ignore the sign for the next ``stop_release_m``.
+5. ``idm_follow`` — IDM on the bumper gap to the first object on the path
+   (services.driving.kinematics.idm_accel), keeping ``idm_jam_m`` to a
+   leader and ``static_jam_m`` (room to steer round) to a standing object.
+6. ``plan_speed`` / ``plan_stop`` — a PID on the plan's own speed (from the
+   spacing of its first waypoints): the IDM desired speed.
+
+Lateral control is a PID on the bearing of a look-ahead point of the
+waypoints. There is no creeping when the car is stuck: getting unstuck is
+the slow system's job (DESIGN §6). The result says which rule acted,
+which object holds the car, and whether a light or a sign holds it, so the
+handoff knows when the stop timer may run.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.planner import Plan
+from services.arbiter.config import FastSafetyConfig
+from services.arbiter.occupancy import Detections, EgoPath, Hit, occupancy
+from services.arbiter.tracking import Actuation, LateralTracker, SpeedTracker, actuate
+from services.driving.control import stopping_distance_m
+from services.driving.kinematics import EGO_LENGTH_M, EGO_WIDTH_M, idm_accel
+
+__all__ = [
+    "Constraint",
+    "FastController",
+    "FastResult",
+    "Rule",
+    "Scene",
+    "StopSignMemory",
+    "plan_speed_mps",
+]
+
+HOLD_ACCEL_MPS2 = -1.0
+"""Requested at a standstill to keep the brake on (pedals give >= 0.6)."""
+
+HALF_LENGTH_M = EGO_LENGTH_M / 2
+
+STANDSTILL_SLACK_M = 2.0
+"""Standing within this of the jam gap, the car stays put instead of creeping."""
+
+LINE_GAIN_PER_S = 2.0
+"""Gain of the speed law that stops the car at a line [1/s]."""
+
+
+class Rule(enum.StrEnum):
+    """Why the fast controller set this tick's control (in priority order)."""
+
+    EMERGENCY_GAP = "emergency_gap"
+    PREDICTED_COLLISION = "predicted_collision"
+    RED_LIGHT = "red_light"
+    RED_LIGHT_BRAKE = "red_light_brake"
+    STOP_SIGN = "stop_sign"
+    STOP_SIGN_WAIT = "stop_sign_wait"
+    IDM_FOLLOW = "idm_follow"
+    PLAN_SPEED = "plan_speed"
+    PLAN_STOP = "plan_stop"
+
+
+_ORDER = {rule: k for k, rule in enumerate(Rule)}
+TRAFFIC_RULES = frozenset(
+    {Rule.RED_LIGHT, Rule.RED_LIGHT_BRAKE, Rule.STOP_SIGN, Rule.STOP_SIGN_WAIT}
+)
+"""Rules that hold the car for a light or a sign (no stop timer there)."""
+OBSTACLE_RULES = frozenset(
+    {Rule.EMERGENCY_GAP, Rule.PREDICTED_COLLISION, Rule.IDM_FOLLOW, Rule.PLAN_STOP}
+)
+"""Rules that can hold the car for an object."""
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """The most acceleration one rule allows this tick."""
+
+    rule: Rule
+    accel_mps2: float
+    detection: int = -1
+    """Detection index the rule reacted to (-1: none)."""
+    full_brake: bool = False
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Everything the rules look at in one tick."""
+
+    speed_mps: float
+    plan_speed_mps: float
+    det: Detections
+    now: Hit | None
+    """First object on the path where it is now."""
+    predicted: tuple[Hit, ...]
+    """First object on the path at each later horizon (where there is one)."""
+    red_light_prob: float
+    stop_sign_prob: float
+    stop_line_m: float | None
+    sim_time_s: float
+    cfg: FastSafetyConfig
+
+
+@dataclass
+class StopSignMemory:
+    """What the stop-sign rule remembers between ticks."""
+
+    odometer_m: float = 0.0
+    served_at_m: float | None = None
+    """Odometer reading when the last full stop was completed."""
+    standing_since_s: float | None = None
+
+
+@dataclass(frozen=True)
+class FastResult:
+    """One tick of the fast controller."""
+
+    actuation: Actuation
+    rule: Rule
+    accel_mps2: float
+    target_speed_mps: float
+    plan_speed_mps: float
+    holder_row: int
+    """Row of ``Plan.objects`` of the object ahead on the path (-1: none)."""
+    holder_gap_m: float | None
+    holder_speed_mps: float
+    obstacle_hold: bool
+    """An object (not a light or sign) is what limits the car; when the car
+    stands, that object holds it (the handoff adds the standstill test)."""
+    traffic_stop: bool
+    """A red light or a stop sign is being obeyed."""
+    constraints: tuple[Constraint, ...] = field(default=())
+
+
+def plan_speed_mps(plan: Plan, points: int) -> float:
+    """Speed the plan asks for: mean spacing of its first waypoint steps."""
+    wp = np.asarray(plan.waypoints_m, dtype=np.float64).reshape(-1, 2)
+    wp = wp[np.isfinite(wp).all(axis=1)]
+    if len(wp) == 0:
+        return 0.0
+    pts = np.vstack(([0.0, 0.0], wp[:points]))
+    steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    return float(steps.mean() / plan.waypoint_dt_s)
+
+
+# -- the rules ---------------------------------------------------------------------
+def emergency_gap(scene: Scene) -> Constraint | None:
+    """Full brake when an object is within the minimum safe distance."""
+    hit, cfg, v = scene.now, scene.cfg, scene.speed_mps
+    if hit is None:
+        return None
+    gap = hit.distance_m - HALF_LENGTH_M
+    if gap >= max(cfg.min_gap_m, v * cfg.reaction_s):
+        return None
+    if hit.speed_along_mps > v + 1.0 and gap > 0.5:
+        return None  # pulling away faster than the car closes in
+    return Constraint(
+        Rule.EMERGENCY_GAP, -cfg.max_decel_mps2, hit.detection, full_brake=v > 0.3
+    )
+
+
+def predicted_collision(scene: Scene) -> Constraint | None:
+    """Stop before a moving object's predicted footprint the car could reach."""
+    cfg, v = scene.cfg, scene.speed_mps
+    worst: Constraint | None = None
+    for hit in scene.predicted:
+        if scene.det.speed[hit.detection] < cfg.standing_speed_mps:
+            continue  # a standing object is where it is now: idm_follow
+        gap = hit.distance_m - HALF_LENGTH_M
+        t = hit.horizon_s
+        reach = v * t + 0.5 * cfg.comfort_accel_mps2 * t * t
+        if gap > reach + cfg.predicted_buffer_m:
+            continue  # the car cannot be there by then
+        room = gap - cfg.predicted_buffer_m
+        if v < 0.3:
+            c = Constraint(Rule.PREDICTED_COLLISION, HOLD_ACCEL_MPS2, hit.detection)
+        elif room < 0.5:
+            c = Constraint(
+                Rule.PREDICTED_COLLISION,
+                -cfg.max_decel_mps2,
+                hit.detection,
+                full_brake=True,
+            )
+        else:
+            need = -v * v / (2.0 * room)
+            c = Constraint(
+                Rule.PREDICTED_COLLISION,
+                max(need, -cfg.max_decel_mps2),
+                hit.detection,
+            )
+        if worst is None or c.accel_mps2 < worst.accel_mps2:
+            worst = c
+    return worst
+
+
+def _line_accel(v: float, gap_m: float, jam_m: float, cfg: FastSafetyConfig) -> float:
+    """Decelerate so as to stand ``jam_m`` before a line ``gap_m`` ahead of the
+    front bumper: drive no faster than the speed from which a stop at
+    ``line_decel_mps2`` ends there, brake exactly as needed once that speed
+    is reached, and hold the brake at the line."""
+    room = gap_m - jam_m
+    if room <= 0.3:
+        return HOLD_ACCEL_MPS2 if v < 0.3 else -cfg.max_decel_mps2
+    allowed = math.sqrt(2.0 * cfg.line_decel_mps2 * room)
+    if v >= allowed:
+        return max(-v * v / (2.0 * room), -cfg.max_decel_mps2)
+    return LINE_GAIN_PER_S * (allowed - v)
+
+
+def red_light(scene: Scene) -> Constraint | None:
+    """Stop at the line of a red (or stoppable yellow) light."""
+    cfg, v = scene.cfg, scene.speed_mps
+    if scene.red_light_prob < cfg.red_light_threshold:
+        return None
+    line = scene.stop_line_m
+    if line is None:
+        return Constraint(
+            Rule.RED_LIGHT_BRAKE,
+            -cfg.max_decel_mps2 if v > 0.3 else HOLD_ACCEL_MPS2,
+            full_brake=v > 0.3,
+        )
+    if v > 1.0 and line < stopping_distance_m(v, cfg.too_late_decel_mps2):
+        return None  # too late to stop before the line: cross it
+    return Constraint(Rule.RED_LIGHT, _line_accel(v, line, cfg.stop_line_jam_m, cfg))
+
+
+def stop_sign(scene: Scene, memory: StopSignMemory) -> Constraint | None:
+    """A full stop at the line, ``stop_hold_s`` standing, then go.
+
+    Updates ``memory`` (the only rule with state).
+    """
+    cfg, v, t = scene.cfg, scene.speed_mps, scene.sim_time_s
+    if memory.served_at_m is not None:
+        if memory.odometer_m - memory.served_at_m < cfg.stop_release_m:
+            return None
+        memory.served_at_m = None
+    if scene.stop_sign_prob < cfg.stop_sign_threshold:
+        memory.standing_since_s = None
+        return None
+    line = scene.stop_line_m
+    near = line is None or line < cfg.stop_near_line_m
+    if v < cfg.stop_speed_mps and near:
+        if memory.standing_since_s is None:
+            memory.standing_since_s = t
+        if t - memory.standing_since_s >= cfg.stop_hold_s:
+            memory.served_at_m = memory.odometer_m
+            memory.standing_since_s = None
+            return None
+        return Constraint(Rule.STOP_SIGN_WAIT, HOLD_ACCEL_MPS2)
+    memory.standing_since_s = None
+    if line is None:
+        return Constraint(
+            Rule.STOP_SIGN,
+            -cfg.max_decel_mps2 if v > 0.3 else HOLD_ACCEL_MPS2,
+            full_brake=v > 0.3,
+        )
+    return Constraint(Rule.STOP_SIGN, _line_accel(v, line, cfg.stop_line_jam_m, cfg))
+
+
+def idm_follow(scene: Scene) -> Constraint | None:
+    """IDM on the gap to the first object on the path."""
+    hit, cfg, v = scene.now, scene.cfg, scene.speed_mps
+    if hit is None:
+        return None
+    gap = hit.distance_m - HALF_LENGTH_M
+    standing = scene.det.speed[hit.detection] < cfg.standing_speed_mps
+    jam = cfg.static_jam_m if standing else cfg.idm_jam_m
+    lead_v = max(hit.speed_along_mps, 0.0)
+    a = float(
+        idm_accel(
+            np.array([v]),
+            np.array([max(scene.plan_speed_mps, v, 1.0)]),
+            np.array([max(gap, 0.0)]),
+            np.array([v - lead_v]),
+            cfg.comfort_accel_mps2,
+            cfg.comfort_decel_mps2,
+            cfg.idm_headway_s,
+            jam,
+        )[0]
+    )
+    if v < 0.3 and gap < jam + STANDSTILL_SLACK_M:
+        a = min(a, HOLD_ACCEL_MPS2)  # stood still: no creeping up
+    return Constraint(Rule.IDM_FOLLOW, a, hit.detection)
+
+
+def plan_speed(scene: Scene, speed_accel: float) -> Constraint:
+    """Track the plan's speed (``speed_accel`` is the speed PID's output)."""
+    if scene.plan_speed_mps < scene.cfg.plan_stop_speed_mps:
+        return Constraint(Rule.PLAN_STOP, min(speed_accel, HOLD_ACCEL_MPS2 / 2))
+    return Constraint(Rule.PLAN_SPEED, speed_accel)
+
+
+def binding(constraints: list[Constraint]) -> Constraint:
+    """The constraint that sets the control: lowest acceleration, then order."""
+    return min(constraints, key=lambda c: (c.accel_mps2, _ORDER[c.rule]))
+
+
+# -- the controller ------------------------------------------------------------------
+class FastController:
+    """Applies the rules every tick and tracks the waypoints (stateful: PIDs,
+    the stop-sign memory and an odometer)."""
+
+    def __init__(self, cfg: FastSafetyConfig | None = None) -> None:
+        self.cfg = cfg or FastSafetyConfig()
+        c = self.cfg
+        self.lateral = LateralTracker(
+            c.lateral_pid, c.lookahead_s, c.lookahead_min_m, c.lookahead_max_m
+        )
+        self.speed = SpeedTracker(c.longitudinal_pid)
+        self.stop_memory = StopSignMemory()
+        self._last_t: float | None = None
+
+    def reset(self) -> None:
+        """Forget everything (a new route)."""
+        self.lateral.reset()
+        self.speed.reset()
+        self.stop_memory = StopSignMemory()
+        self._last_t = None
+
+    def scene(self, plan: Plan, speed_mps: float, sim_time_s: float) -> Scene:
+        """The rules' view of one plan."""
+        cfg = self.cfg
+        det = Detections.from_rows(plan.objects, cfg.min_object_score)
+        path = EgoPath.from_waypoints(plan.waypoints_m, cfg.look_m)
+        horizons = (0.0, *cfg.horizons_s)
+        hits = occupancy(
+            path,
+            det,
+            horizons,
+            EGO_WIDTH_M / 2 + cfg.clearance_m,
+            cfg.pedestrian_clearance_m - cfg.clearance_m,
+        )
+        return Scene(
+            speed_mps=max(speed_mps, 0.0),
+            plan_speed_mps=min(
+                plan_speed_mps(plan, cfg.plan_speed_points), cfg.max_speed_mps
+            ),
+            det=det,
+            now=hits[0],
+            predicted=tuple(h for h in hits[1:] if h is not None),
+            red_light_prob=plan.red_light_prob,
+            stop_sign_prob=plan.stop_sign_prob,
+            stop_line_m=plan.stop_line_m,
+            sim_time_s=sim_time_s,
+            cfg=cfg,
+        )
+
+    def step(self, plan: Plan, speed_mps: float, sim_time_s: float) -> FastResult:
+        """The control for this tick's plan at the measured speed."""
+        cfg = self.cfg
+        v = max(speed_mps, 0.0)
+        if self._last_t is not None and sim_time_s > self._last_t:
+            self.stop_memory.odometer_m += v * (sim_time_s - self._last_t)
+        self._last_t = sim_time_s
+        scene = self.scene(plan, v, sim_time_s)
+        constraints = [
+            c
+            for c in (
+                emergency_gap(scene),
+                predicted_collision(scene),
+                red_light(scene),
+                stop_sign(scene, self.stop_memory),
+                idm_follow(scene),
+                plan_speed(scene, self.speed.accel(scene.plan_speed_mps, v)),
+            )
+            if c is not None
+        ]
+        chosen = binding(constraints)
+        accel = float(
+            np.clip(chosen.accel_mps2, -cfg.max_decel_mps2, cfg.comfort_accel_mps2)
+        )
+        raw_path = EgoPath.from_waypoints(plan.waypoints_m, 0.0)
+        steer = self.lateral.steer(
+            raw_path if scene.plan_speed_mps >= cfg.plan_stop_speed_mps else None, v
+        )
+        traffic = any(c.rule in TRAFFIC_RULES for c in constraints)
+        holder_row, holder_gap, holder_speed = -1, None, 0.0
+        if scene.now is not None:
+            gap = scene.now.distance_m - HALF_LENGTH_M
+            if gap < cfg.hold_gap_m:
+                holder_row = int(scene.det.row[scene.now.detection])
+                holder_gap = max(gap, 0.0)
+                holder_speed = float(scene.det.speed[scene.now.detection])
+        if chosen.rule is Rule.PREDICTED_COLLISION and holder_row < 0:
+            holder_row = int(scene.det.row[chosen.detection])
+            holder_speed = float(scene.det.speed[chosen.detection])
+        obstacle = (
+            not traffic
+            and chosen.rule in OBSTACLE_RULES
+            and (holder_row >= 0 or chosen.rule is not Rule.PLAN_STOP)
+        )
+        target = max(0.0, min(scene.plan_speed_mps, v + accel))
+        return FastResult(
+            actuation=actuate(accel, v, steer, full_brake=chosen.full_brake),
+            rule=chosen.rule,
+            accel_mps2=accel,
+            target_speed_mps=target,
+            plan_speed_mps=scene.plan_speed_mps,
+            holder_row=holder_row,
+            holder_gap_m=holder_gap,
+            holder_speed_mps=holder_speed,
+            obstacle_hold=obstacle and holder_row >= 0,
+            traffic_stop=traffic,
+            constraints=tuple(constraints),
+        )

@@ -1,0 +1,206 @@
+"""The fast safety controller on constructed scenes, in closed loop with the
+world's actuation model (tests/unit/arbiter/roadworld.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from schemas.common import ActorKind
+from services.arbiter.config import FastSafetyConfig
+from services.arbiter.safety import FastController, FastResult, Rule
+from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad
+
+CFG = FastSafetyConfig()
+
+
+def drive(road: StraightRoad, seconds: float, flags=None) -> list[FastResult]:
+    ctl = FastController(CFG)
+    out = []
+    for _ in range(round(seconds / 0.05)):
+        plan = road.plan(**(flags(road) if flags else {}))
+        result = ctl.step(plan, road.ego.v, road.t)
+        road.step(result.actuation)
+        out.append(result)
+    return out
+
+
+def rules(results: list[FastResult]) -> set[str]:
+    return {r.rule.value for r in results}
+
+
+def test_free_road_tracks_the_plan_speed_and_lane() -> None:
+    road = StraightRoad(ego=Ego(y=0.8, v=4.0), plan_speed_mps=9.0)
+    results = drive(road, 20.0)
+    assert road.ego.v == pytest.approx(9.0, abs=0.2)
+    assert abs(road.ego.y) < 0.15  # steered back onto the lane centre
+    assert rules(results[-100:]) == {Rule.PLAN_SPEED.value}
+
+
+def test_brakes_for_a_pedestrian_crossing_the_path() -> None:
+    ped = Body(32.0, -5.0, math.pi / 2, 1.4, 0.6, 0.6, ActorKind.PEDESTRIAN)
+    road = StraightRoad(ego=Ego(v=8.0), bodies=[ped], plan_speed_mps=8.0)
+    log = []
+    ctl = FastController(CFG)
+    for _ in range(240):
+        result = ctl.step(road.plan(), road.ego.v, road.t)
+        road.step(result.actuation)
+        log.append((road.clearance_m(ped), road.ego.v, result.rule))
+    assert min(c for c, _, _ in log) > 1.0  # never came close
+    assert min(v for _, v, _ in log) < 3.0  # it did slow down for it
+    first_reaction = next(r for _, _, r in log if r is not Rule.PLAN_SPEED)
+    assert first_reaction is Rule.PREDICTED_COLLISION  # before it was in the path
+    assert road.ego.v > 6.0  # and went on once it had crossed
+
+
+def test_brakes_hard_for_a_car_cutting_across_close_ahead() -> None:
+    car = Body(16.0, -8.0, math.pi / 2, 6.0)
+    road = StraightRoad(ego=Ego(v=10.0), bodies=[car], plan_speed_mps=10.0)
+    ctl = FastController(CFG)
+    closest = math.inf
+    seen = set()
+    for _ in range(100):
+        result = ctl.step(road.plan(), road.ego.v, road.t)
+        road.step(result.actuation)
+        closest = min(closest, road.clearance_m(car))
+        seen.add(result.rule)
+    assert closest > 0.5
+    assert Rule.PREDICTED_COLLISION in seen
+
+
+def test_follows_a_lead_car_at_the_idm_gap() -> None:
+    lead = Body(30.0, 0.0, 0.0, 6.0)
+    road = StraightRoad(ego=Ego(v=9.0), bodies=[lead], plan_speed_mps=11.0)
+    results = drive(road, 45.0)
+    gap = lead.x - lead.length / 2 - road.ego.front_x
+    equilibrium = CFG.idm_jam_m + 6.0 * CFG.idm_headway_s  # IDM s* at dv = 0
+    assert road.ego.v == pytest.approx(6.0, abs=0.3)
+    assert gap == pytest.approx(equilibrium, abs=2.0)
+    assert results[-1].rule is Rule.IDM_FOLLOW
+    assert results[-1].holder_row == 0  # the car it follows limits it
+
+
+def test_stops_behind_a_standing_car_with_room_to_steer_round_and_is_held() -> None:
+    parked = Body(40.0, 0.0, 0.0, 0.0)
+    road = StraightRoad(ego=Ego(v=8.0), bodies=[parked], plan_speed_mps=8.0)
+    results = drive(road, 20.0)
+    gap = parked.x - parked.length / 2 - road.ego.front_x
+    assert road.ego.v < 0.05
+    assert CFG.static_jam_m - 1.0 < gap < CFG.static_jam_m + 2.0
+    last = results[-1]
+    assert last.obstacle_hold and not last.traffic_stop
+    assert last.rule is Rule.IDM_FOLLOW
+    assert last.actuation.brake >= 0.6  # held, no creeping forward
+    assert all(r.actuation.throttle == 0.0 for r in results[-100:])
+
+
+def red_until(t_green: float, line_x: float):
+    def flags(road: StraightRoad) -> dict:
+        ahead = line_x - road.ego.front_x
+        red = road.t < t_green and 0.0 <= ahead <= 40.0
+        return {"red_light_prob": 0.95 if red else 0.02, "stop_line_x": line_x}
+
+    return flags
+
+
+def test_stops_at_a_red_light_at_its_stop_line_then_goes_on_green() -> None:
+    line = 90.0
+    road = StraightRoad(ego=Ego(v=10.0), plan_speed_mps=10.0)
+    results = drive(road, 25.0, red_until(20.0, line))
+    stopped = [r for r in results[:400] if r.rule is Rule.RED_LIGHT]
+    assert stopped, "the red light never acted"
+    at_line = results[399]
+    assert at_line.traffic_stop and not at_line.obstacle_hold
+    road2 = StraightRoad(ego=Ego(v=10.0), plan_speed_mps=10.0)
+    drive(road2, 19.0, red_until(20.0, line))
+    assert road2.ego.v < 0.05
+    assert 0.0 < line - road2.ego.front_x < 2.0  # just before the line
+    assert road.ego.front_x > line + 5.0  # went on when it turned green
+
+
+def test_red_light_without_a_predicted_line_brakes_at_once() -> None:
+    road = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
+    ctl = FastController(CFG)
+    result = ctl.step(road.plan(red_light_prob=0.9), road.ego.v, road.t)
+    assert result.rule is Rule.RED_LIGHT_BRAKE
+    assert result.actuation.brake == 1.0 and result.actuation.throttle == 0.0
+
+
+def test_a_red_light_too_close_to_stop_for_is_crossed() -> None:
+    road = StraightRoad(ego=Ego(v=12.0), plan_speed_mps=12.0)
+    ctl = FastController(CFG)
+    plan = road.plan(red_light_prob=0.9, stop_line_x=road.ego.front_x + 6.0)
+    result = ctl.step(plan, road.ego.v, road.t)
+    assert result.rule is Rule.PLAN_SPEED
+    assert result.actuation.brake == 0.0
+
+
+def test_stop_sign_full_stop_then_go() -> None:
+    line = 70.0
+
+    def flags(road: StraightRoad) -> dict:
+        ahead = line - road.ego.front_x
+        sign = -1.0 <= ahead <= 40.0  # the planner sees it until the line
+        return {"stop_sign_prob": 0.9 if sign else 0.0, "stop_line_x": line}
+
+    road = StraightRoad(ego=Ego(v=10.0), plan_speed_mps=10.0)
+    ctl = FastController(CFG)
+    trace = []
+    for _ in range(500):
+        result = ctl.step(road.plan(**flags(road)), road.ego.v, road.t)
+        road.step(result.actuation)
+        trace.append((road.t, road.ego.v, line - road.ego.front_x, result.rule))
+    standing = [t for t, v, ahead, _ in trace if v < CFG.stop_speed_mps and ahead < 4]
+    assert standing, "it never stopped fully at the line"
+    assert max(standing) - min(standing) >= CFG.stop_hold_s - 0.1
+    assert min(a for _, v, a, _ in trace if v < 0.1) > 0.0  # stopped before it
+    assert {Rule.STOP_SIGN, Rule.STOP_SIGN_WAIT} <= {r for *_, r in trace}
+    assert road.ego.front_x > line + 20.0  # then went on, sign still in view
+    assert road.ego.v > 7.0
+
+
+def test_ignores_a_slower_car_in_the_next_lane_and_an_oncoming_car() -> None:
+    beside = Body(15.0, 3.5, 0.0, 3.0)
+    oncoming = Body(60.0, 3.5, math.pi, 10.0)
+    road = StraightRoad(ego=Ego(v=9.0), bodies=[beside, oncoming], plan_speed_mps=9.0)
+    results = drive(road, 8.0)
+    assert rules(results) == {Rule.PLAN_SPEED.value}
+    assert road.ego.v == pytest.approx(9.0, abs=0.2)
+    assert all(r.holder_row == -1 for r in results)
+
+
+def test_pedestrians_get_a_wider_berth_than_props() -> None:
+    cone = Body(30.0, -2.0, 0.0, 0.0, 0.4, 0.4, ActorKind.STATIC)
+    road = StraightRoad(ego=Ego(v=6.0), bodies=[cone], plan_speed_mps=6.0)
+    assert rules(drive(road, 8.0)) == {Rule.PLAN_SPEED.value}
+    assert road.ego.x > 40.0
+    walker = Body(30.0, -2.0, math.pi / 2, 0.0, 0.5, 0.5, ActorKind.PEDESTRIAN)
+    road = StraightRoad(ego=Ego(v=6.0), bodies=[walker], plan_speed_mps=6.0)
+    results = drive(road, 12.0)
+    assert road.ego.v < 0.05 and road.ego.front_x < walker.x
+    assert results[-1].obstacle_hold
+
+
+def test_a_plan_that_stops_brakes_and_holds_without_an_obstacle_hold() -> None:
+    road = StraightRoad(ego=Ego(v=6.0), plan_speed_mps=0.0)
+    results = drive(road, 6.0)
+    assert road.ego.v < 0.05
+    assert results[-1].rule is Rule.PLAN_STOP
+    assert not results[-1].obstacle_hold  # nothing holds it: no stop timer
+    assert results[-1].actuation.brake >= 0.6
+
+
+def test_garbage_rows_and_empty_waypoints_are_safe() -> None:
+    road = StraightRoad(ego=Ego(v=5.0), plan_speed_mps=5.0)
+    plan = road.plan()
+    rows = np.array(
+        [[np.nan, 0, 0, 0, 4, 2, 0.9, 1], [10, 0, 0, 0, 4, 2, 0.1, 1]], np.float32
+    )
+    junk = plan.model_copy(
+        update={"objects": rows, "waypoints_m": np.zeros((0, 2), np.float32)}
+    )
+    result = FastController(CFG).step(junk, road.ego.v, road.t)
+    assert result.rule is Rule.PLAN_STOP  # no waypoints: stop, no crash
+    assert result.holder_row == -1  # NaN row and low-score row ignored

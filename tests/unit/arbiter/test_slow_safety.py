@@ -1,0 +1,193 @@
+"""The slow safety controller on a straight two-way road built by hand."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from schemas.common import ActorKind
+from schemas.llm import Decision
+from schemas.sim import LaneMarking
+from services.arbiter.config import SlowSafetyConfig
+from services.arbiter.modes import SlowStatus
+from services.arbiter.slow_safety import SlowController, offset_profile
+from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad, straight_town
+
+CFG = SlowSafetyConfig()
+
+
+@dataclass
+class Log:
+    status: SlowStatus = SlowStatus.RUNNING
+    reason: str = ""
+    ticks: int = 0
+    max_speed: float = 0.0
+    min_clearance: dict[int, float] = field(default_factory=dict)
+    ys: list[float] = field(default_factory=list)
+    rules: set[str] = field(default_factory=set)
+    moved_before_s: float | None = None
+
+
+def execute(
+    road: StraightRoad,
+    decision: Decision,
+    *,
+    holder: Body | None,
+    seconds: float = 30.0,
+    town=None,
+) -> Log:
+    town = town or straight_town()
+    e = road.ego
+    ctl = SlowController(CFG)
+    error = ctl.start(
+        decision,
+        town=town,
+        pose=(e.x, e.y, e.yaw),
+        route_xy=np.array([[e.x, 0.0], [400.0, 0.0]]),
+        plan=road.plan(),
+        holder_xy=None if holder is None else (holder.x, holder.y),
+        holder_length_m=0.0 if holder is None else holder.length,
+        sim_time_s=road.t,
+    )
+    assert error == ""
+    log = Log()
+    for _ in range(round(seconds / 0.05)):
+        result = ctl.step(road.plan(), (e.x, e.y, e.yaw), e.v, road.t)
+        road.step(result.actuation)
+        log.ticks += 1
+        log.max_speed = max(log.max_speed, e.v)
+        log.ys.append(e.y)
+        log.rules.add(result.rule)
+        if log.moved_before_s is None and e.v > 0.5:
+            log.moved_before_s = road.t
+        for k, b in enumerate(road.bodies):
+            c = road.clearance_m(b)
+            log.min_clearance[k] = min(log.min_clearance.get(k, math.inf), c)
+        if result.status is not SlowStatus.RUNNING:
+            log.status, log.reason = result.status, result.reason
+            break
+    return log
+
+
+def blocked_road(*others: Body) -> tuple[StraightRoad, Body]:
+    """The ego standing 6 m behind a broken-down car in its lane."""
+    car = Body(40.0, 0.0, 0.0, 0.0)
+    ego = Ego(x=car.x - car.length / 2 - 6.0 - 2.3)
+    return StraightRoad(ego=ego, bodies=[car, *others], plan_speed_mps=0.0), car
+
+
+def test_offset_profile_blends_between_knots() -> None:
+    knots = [(0.0, 0.0), (10.0, 3.5), (30.0, 3.5), (40.0, 0.0)]
+    s = np.array([-5.0, 0.0, 5.0, 10.0, 20.0, 35.0, 40.0, 60.0])
+    got = offset_profile(knots, s)
+    assert got.tolist() == pytest.approx([0, 0, 1.75, 3.5, 3.5, 1.75, 0, 0])
+
+
+def test_overtakes_a_broken_down_car_through_a_clear_oncoming_lane() -> None:
+    road, car = blocked_road()
+    log = execute(road, Decision.OVERTAKE_LEFT, holder=car)
+    assert log.status is SlowStatus.COMPLETED, log.reason
+    assert log.min_clearance[0] > 0.3  # passed it with room
+    assert max(log.ys) > 2.8  # in the oncoming lane while passing
+    assert abs(road.ego.y) < CFG.done_offset_m + 0.1  # back in its own lane
+    assert road.ego.x - 2.3 > car.x + car.length / 2  # beyond the car
+    assert log.max_speed <= CFG.max_speed_mps + 0.05
+
+
+def test_overtake_waits_until_the_oncoming_car_has_passed() -> None:
+    oncoming = Body(60.0, 3.5, math.pi, 8.0)  # in view from the start
+    road, car = blocked_road(oncoming)
+    passes_s = (oncoming.x - road.ego.x) / oncoming.v
+    log = execute(road, Decision.OVERTAKE_LEFT, holder=car)
+    assert log.status is SlowStatus.COMPLETED, log.reason
+    assert "slow_wait_clear" in log.rules
+    assert log.moved_before_s is not None and log.moved_before_s > passes_s - 1.0
+    assert log.min_clearance[1] > 1.0  # never near the oncoming car
+
+
+def test_overtake_aborts_when_the_oncoming_lane_stays_closed() -> None:
+    parked_opposite = Body(45.0, 3.5, math.pi, 0.0)
+    road, car = blocked_road(parked_opposite)
+    log = execute(road, Decision.OVERTAKE_LEFT, holder=car, seconds=20.0)
+    assert log.status is SlowStatus.ABORTED
+    assert "oncoming lane" in log.reason
+    assert max(abs(y) for y in log.ys) < 0.3  # it never pulled out
+    assert road.ego.v < 0.1
+
+
+def test_lane_change_waits_for_a_car_beside_then_completes() -> None:
+    town = straight_town(same_direction_right=True)
+    beside = Body(20.0, -3.5, 0.0, 2.0)
+    road, car = blocked_road(beside)
+    log = execute(road, Decision.LANE_CHANGE_RIGHT, holder=car, town=town)
+    assert log.status is SlowStatus.COMPLETED, log.reason
+    assert "slow_wait_clear" in log.rules
+    assert road.ego.y == pytest.approx(-3.5, abs=CFG.done_offset_m + 0.1)
+    assert min(log.min_clearance.values()) > 0.3
+
+
+def test_overtake_is_refused_where_no_oncoming_lane_exists() -> None:
+    town = straight_town(same_direction_right=True)
+    road, car = blocked_road()
+    road.ego.y, road.bodies[0].y = -3.5, -3.5  # now on the rightmost lane
+    ctl = SlowController(CFG)
+    e = road.ego
+    error = ctl.start(
+        Decision.OVERTAKE_LEFT,
+        town=town,
+        pose=(e.x, e.y, e.yaw),
+        route_xy=np.array([[0.0, -3.5], [400.0, -3.5]]),
+        plan=road.plan(),
+        holder_xy=(car.x, car.y),
+        holder_length_m=car.length,
+        sim_time_s=0.0,
+    )
+    assert "wrong way" in error
+
+
+def test_nudge_passes_a_double_parked_car_within_its_lane() -> None:
+    car = Body(40.0, -1.6, 0.0, 0.0)  # half on the kerb
+    ego = Ego(x=car.x - car.length / 2 - 6.0 - 2.3)
+    road = StraightRoad(ego=ego, bodies=[car], plan_speed_mps=0.0)
+    log = execute(road, Decision.NUDGE_LEFT, holder=car)
+    assert log.status is SlowStatus.COMPLETED, log.reason
+    assert max(log.ys) < 1.3  # within about a metre of its lane centre
+    assert log.min_clearance[0] > 0.15
+
+
+def test_proceed_still_brakes_for_a_pedestrian_stepping_in() -> None:
+    walker = Body(25.0, -4.0, math.pi / 2, 1.2, 0.5, 0.5, ActorKind.PEDESTRIAN)
+    road = StraightRoad(ego=Ego(x=0.0), bodies=[walker], plan_speed_mps=0.0)
+    log = execute(road, Decision.PROCEED, holder=None, seconds=20.0)
+    assert log.min_clearance[0] > 0.3
+    assert {
+        "slow_predicted_collision",
+        "slow_emergency_gap",
+        "slow_idm_follow",
+    } & log.rules
+    assert log.max_speed <= 4.0 + 0.05  # PROCEED's own cap
+
+
+def test_creep_is_slow_and_completes_after_a_few_metres() -> None:
+    road = StraightRoad(ego=Ego(x=0.0), plan_speed_mps=0.0)
+    log = execute(road, Decision.CREEP, holder=None)
+    assert log.status is SlowStatus.COMPLETED
+    assert log.max_speed <= 2.05
+    assert 3.5 < road.ego.x < 8.0
+
+
+def test_stop_holds_the_car() -> None:
+    road = StraightRoad(ego=Ego(x=0.0, v=3.0), plan_speed_mps=8.0)
+    log = execute(road, Decision.STOP, holder=None, seconds=4.0)
+    assert log.status is SlowStatus.RUNNING  # the handoff ends it by duration
+    assert road.ego.v < 0.05
+
+
+def test_solid_centre_line_keeps_the_offsets_but_the_map_decides() -> None:
+    town = straight_town(centre=LaneMarking.DOUBLE_SOLID)
+    road, car = blocked_road()
+    log = execute(road, Decision.OVERTAKE_LEFT, holder=car, town=town)
+    assert log.status is SlowStatus.COMPLETED  # offered only for a standing car
