@@ -3,7 +3,9 @@
 # Sets up .venv if missing; stops everything on exit or Ctrl-C and leaves
 # no process behind. Environment:
 #   LEAD_ROUTES  route file (default routes/dev.yaml)
-#   LEAD_AGENT   who drives (default expert)
+#   LEAD_AGENT   who drives: expert (default), ad (planner + arbiter --no-llm)
+#                or lead (planner + arbiter + LLM workers)
+#   LEAD_WORKERS rule-based LLM workers for LEAD_AGENT=lead (default 2)
 #   LEAD_OUT     results folder (default runs/run_all-<time>)
 #   LEAD_PORT    router port on 127.0.0.1 (default: a free one)
 set -euo pipefail
@@ -14,6 +16,11 @@ cd "$ROOT"
 PY="$VENV/bin/python"
 ROUTES="${LEAD_ROUTES:-routes/dev.yaml}"
 AGENT="${LEAD_AGENT:-expert}"
+WORKERS="${LEAD_WORKERS:-2}"
+case "$AGENT" in
+  expert|ad|lead) ;;
+  *) echo "LEAD_AGENT must be expert, ad or lead (not '$AGENT')" >&2; exit 2 ;;
+esac
 OUT="${LEAD_OUT:-runs/run_all-$(date +%Y%m%d-%H%M%S)}"
 PORT="${LEAD_PORT:-$("$PY" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}"
 ENDPOINT="tcp/127.0.0.1:$PORT"
@@ -51,7 +58,22 @@ start() {  # start NAME READY-TEXT ARGS...: run `lead ARGS` in the background, w
 session=(--connect "$ENDPOINT" --run "$RUN" --log-json)
 start router "router ready" router --listen "$ENDPOINT"
 start sim "sim ready" sim "${session[@]}"
-start "$AGENT" "$AGENT ready" "$AGENT" "${session[@]}"
+case "$AGENT" in
+  expert)
+    start expert "expert ready" expert "${session[@]}"
+    ;;
+  ad)
+    start planner "planner ready" planner "${session[@]}"
+    start arbiter "arbiter ready" arbiter --no-llm "${session[@]}"
+    ;;
+  lead)
+    for k in $(seq 0 $((WORKERS - 1))); do
+      start "worker-$k" "worker ready" worker --id "$RUN-w$k" --backend rule "${session[@]}"
+    done
+    start planner "planner ready" planner "${session[@]}"
+    start arbiter "arbiter ready" arbiter "${session[@]}"
+    ;;
+esac
 
 echo "driving $ROUTES with the $AGENT (results in $OUT)"
 "$PY" -m services.lead eval --join --connect "$ENDPOINT" --run "$RUN" \

@@ -41,8 +41,10 @@ __all__ = ["main"]
 
 _log = get_logger("eval")
 
-AGENTS = ("expert",)
-"""Agents ``lead eval`` can start."""
+AGENTS = ("expert", "ad", "lead")
+"""Agents ``lead eval`` can start: the privileged expert; ``ad``, the E2E
+planner and the arbiter's fast path alone (``lead arbiter --no-llm``);
+``lead``, the full stack with ``--workers`` rule-based LLM workers."""
 
 
 def _free_port() -> int:
@@ -68,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="output folder (default runs/eval-<time>)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of traffic and scenarios")
+    p.add_argument(
+        "--workers", type=int, default=2, help="LLM workers started for --agent lead"
+    )
     p.add_argument(
         "--parallel", type=int, default=1, help="simulations run side by side"
     )
@@ -100,12 +105,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _start_stack(group: ProcessGroup, endpoint: str, run: str, agent: str) -> None:
+def _start_stack(
+    group: ProcessGroup, endpoint: str, run: str, agent: str, workers: int = 2
+) -> None:
+    """Start one world and one agent stack on ``run`` (separate processes)."""
     common = ["--connect", endpoint, "--run", run, "--log-json"]
     sim = group.start_lead(f"sim-{run}", "sim", *common)
-    driver = group.start_lead(f"{agent}-{run}", agent, *common)
+    # (log name, ready marker, command line)
+    if agent == "expert":
+        drivers = [(f"expert-{run}", "expert ready", ["expert", *common])]
+    else:
+        no_llm = ["--no-llm"] if agent == "ad" else []
+        drivers = [
+            (f"planner-{run}", "planner ready", ["planner", *common]),
+            (f"arbiter-{run}", "arbiter ready", ["arbiter", *no_llm, *common]),
+        ]
+        if agent == "lead":
+            ids = [f"{run}-w{k}" for k in range(max(workers, 1))]
+            drivers += [
+                (
+                    f"worker-{i}",
+                    "worker ready",
+                    ["worker", "--id", i, "--backend", "rule", *common],
+                )
+                for i in ids
+            ]
+    children = [
+        (group.start_lead(name, *argv), marker) for name, marker, argv in drivers
+    ]
     group.wait_ready(sim, "sim ready")
-    group.wait_ready(driver, f"{agent} ready")
+    for child, marker in children:
+        group.wait_ready(child, marker)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             group.wait_ready(router, "router ready")
             runs = [f"eval{os.getpid()}-{k}" for k in range(parallel)]
             for run in runs:
-                _start_stack(group, endpoint, run, args.agent)
+                _start_stack(group, endpoint, run, args.agent, args.workers)
         for run in runs:
             buses.append(
                 ZenohBus(ZenohSettings(mode="peer", connect=[endpoint]), run=run)

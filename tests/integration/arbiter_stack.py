@@ -15,17 +15,21 @@ processes (``python -m tests.integration.arbiter_stack planner|worker ...``).
 from __future__ import annotations
 
 import argparse
+import sys
 import threading
 import time
 
 import numpy as np
 
+from schemas import AdminOp, AdminRequest, SimState
 from schemas.common import NavCommand, SignalState
 from schemas.llm import Decision, DecisionReply, ReasoningTrace, SceneQuery
 from schemas.planner import Plan
+from schemas.route import RouteSpec
 from schemas.sim import MapRequest, WorldTruth
-from schemas.topics import LLM_ALIVE, LLM_WORKER, MAP, PLAN, TRUTH
+from schemas.topics import ADMIN, LLM_ALIVE, LLM_WORKER, MAP, PLAN, TRUTH
 from services.common.bus import Bus
+from services.common.procs import Child, ProcessGroup
 from services.driving.control import can_stop
 from services.driving.geometry import to_local
 from services.driving.map_codec import town_from_map
@@ -188,6 +192,63 @@ class ScriptedWorker:
             latency_s=round(time.monotonic() - started, 4),
             scene_text=f"stopped for {query.stopped_for_s:.1f} s",
         )
+
+
+def start_stack(
+    group: ProcessGroup,
+    endpoint: str,
+    run: str,
+    *,
+    arbiter: list[str],
+    workers: dict[str, float] | None = None,
+) -> dict[str, Child]:
+    """sim, stand-in planner, arbiter (and scripted workers) as processes."""
+    common = ["--connect", endpoint, "--run", run]
+    started = {}
+    for worker_id, delay in (workers or {}).items():
+        started[worker_id] = group.start(
+            worker_id,
+            [
+                sys.executable,
+                "-m",
+                "tests.integration.arbiter_stack",
+                "worker",
+                "--id",
+                worker_id,
+                "--delay-s",
+                str(delay),
+                *common,
+            ],
+        )
+    started["sim"] = group.start_lead(
+        "sim", "sim", *common, "--set", "control_timeout_s=10"
+    )
+    started["planner"] = group.start(
+        "planner",
+        [sys.executable, "-m", "tests.integration.arbiter_stack", "planner", *common],
+    )
+    started["arbiter"] = group.start_lead(
+        "arbiter", "arbiter", *arbiter, *common, "--set", "plan_wait_s=5"
+    )
+    for name, child in started.items():
+        marker = f"worker {name} ready" if name in (workers or {}) else f"{name} ready"
+        group.wait_ready(child, marker, timeout_s=120.0)
+    return started
+
+
+def admin(bus: Bus, op: AdminOp, **kwargs):
+    assert bus.wait_for_server(ADMIN, 30.0)
+    return bus.get(ADMIN, AdminRequest(op=op, **kwargs), timeout_s=30.0)
+
+
+def drive(bus: Bus, route: RouteSpec, limit_s: float, seed: int = 0):
+    assert admin(bus, AdminOp.LOAD_ROUTE, route=route, seed=seed).ok
+    assert admin(bus, AdminOp.START).ok
+    deadline = time.monotonic() + limit_s
+    while admin(bus, AdminOp.STATUS).status.state is not SimState.ENDED:
+        assert time.monotonic() < deadline, "route did not end in time"
+        time.sleep(0.25)
+    return admin(bus, AdminOp.RESULTS).record
 
 
 def _main() -> int:

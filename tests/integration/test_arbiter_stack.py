@@ -1,0 +1,64 @@
+"""The AD stack as separate processes over real Zenoh, in lockstep: the world
+service (``lead sim``), a planner and the arbiter (``lead arbiter --no-llm``).
+
+The planner here is the test stand-in of ``tests/integration/arbiter_stack.py``
+that derives its plans from the privileged truth, because the trained
+``lead planner`` is not in this tree yet; once it is, this test should start
+``lead planner`` instead (the arbiter only ever sees ``planner/plan``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from schemas.route import RouteSpec, TrafficSpec
+from schemas.topics import ARBITER_STATE
+from services.common.procs import ProcessGroup
+from tests.conftest import zenoh_peer
+from tests.integration.arbiter_stack import drive, start_stack
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+
+SHORT = RouteSpec(
+    id="it-arbiter-short",
+    town="town02",
+    path=["a1", "b1"],
+    start_frac=0.15,
+    end_frac=0.75,
+    traffic=TrafficSpec(vehicles=6, pedestrians=2),
+)
+
+
+@pytest.fixture
+def group(tmp_path: Path) -> Iterator[ProcessGroup]:
+    g = ProcessGroup(tmp_path / "logs")
+    try:
+        yield g
+    finally:
+        g.stop_all()
+
+
+def test_sim_planner_and_arbiter_processes_complete_a_route_in_lockstep(
+    router_endpoint: str, group: ProcessGroup
+) -> None:
+    run = "itad"
+    start_stack(group, router_endpoint, run, arbiter=["--no-llm"])
+    bus = zenoh_peer(router_endpoint, run)
+    try:
+        states = bus.subscribe(ARBITER_STATE)
+        record = drive(bus, SHORT, 240.0)
+        state = states.last
+    finally:
+        bus.close()
+    assert record.status == "Completed", record.status
+    assert record.scores.score_route == 100.0
+    assert not any(record.infractions.values()), record.infractions
+    lead = record.lead
+    assert lead["late_controls"] == 0
+    assert lead["slow_waits"] == 0 and lead["decisions"] == []
+    driven = record.meta.duration_game
+    assert lead["mode_time_s"]["e2e"] > 0.9 * driven, lead["mode_time_s"]
+    assert state is not None and state.active_rule and state.live_workers == 0
