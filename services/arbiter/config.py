@@ -178,6 +178,14 @@ class SlowSafetyConfig(ServiceConfig):
         default=12.0, gt=0.0, description="length of a full lane-width shift"
     )
     nudge_ramp_m: float = Field(default=6.0, gt=0.0)
+    return_margin_m: float = Field(
+        default=2.0,
+        ge=0.0,
+        description="the car moves back once its rear is this far past the obstacle",
+    )
+    return_ramp_m: float = Field(
+        default=9.0, gt=0.0, description="length of the move back into the lane"
+    )
     pass_gap_s: float = Field(
         default=3.0,
         ge=0.0,

@@ -347,11 +347,20 @@ class SlowController:
             ramp = min(ramp, max(run.holder.s_lo - HALF_LENGTH_M - s0, 4.0))
         knots = [(s0, o0), (s0 + ramp, target)]
         if m.lateral in (Lateral.OFFSET, Lateral.OPPOSITE_PASS) and run.holder:
-            back = run.holder.s_hi + HALF_LENGTH_M + m.pass_margin_m
+            back = self.return_start(run)
             back = max(back, s0 + ramp)
-            back_ramp = c.nudge_ramp_m if m.lateral is Lateral.OFFSET else c.ramp_m
+            back_ramp = (
+                c.nudge_ramp_m if m.lateral is Lateral.OFFSET else c.return_ramp_m
+            )
             knots += [(back, target), (back + back_ramp, 0.0)]
         return knots
+
+    def return_start(self, run: _Run) -> float:
+        """Where the car begins to move back: its rear clear of the obstacle
+        by ``return_margin_m`` (the decision completes later, at
+        ``pass_margin_m``)."""
+        assert run.holder is not None
+        return run.holder.s_hi + HALF_LENGTH_M + self.cfg.return_margin_m
 
     def _extend_holder(
         self, run: _Run, det: Detections, pose: tuple[float, float, float]
@@ -359,15 +368,23 @@ class SlowController:
         if run.holder is None or len(det) == 0:
             return
         world = to_world(det.xy, *pose)
-        c = self.cfg
+        c, h = self.cfg, run.holder
+        spans = []
         for k in np.flatnonzero(det.speed < 0.5):
             s, lat = run.ref.project(float(world[k, 0]), float(world[k, 1]))
-            if abs(lat) > run.lane_width_m / 2 + det.width[k] / 2:
-                continue
-            half = max(det.length[k], det.width[k]) / 2
-            h = run.holder
-            if h.s_lo - c.cluster_gap_m <= s <= h.s_hi + c.cluster_gap_m:
-                h.s_lo, h.s_hi = min(h.s_lo, s - half), max(h.s_hi, s + half)
+            if abs(lat) <= run.lane_width_m / 2 + det.width[k] / 2:
+                half = max(det.length[k], det.width[k]) / 2
+                spans.append((s - half, s + half))
+        grown = True
+        while grown:  # standing things that follow closely pass as one
+            grown = False
+            for lo, hi in spans:
+                touches = (
+                    lo <= h.s_hi + c.cluster_gap_m and hi >= h.s_lo - c.cluster_gap_m
+                )
+                if touches and (lo < h.s_lo or hi > h.s_hi):
+                    h.s_lo, h.s_hi = min(h.s_lo, lo), max(h.s_hi, hi)
+                    grown = True
 
     def step(
         self,
@@ -405,7 +422,7 @@ class SlowController:
             and m.lateral is not Lateral.OFFSET
         ):
             s_return = (
-                (run.holder.s_hi + HALF_LENGTH_M + m.pass_margin_m + c.ramp_m)
+                self.return_start(run) + c.return_ramp_m
                 if run.holder is not None
                 else s_ego + c.ramp_m
             )

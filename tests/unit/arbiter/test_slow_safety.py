@@ -191,3 +191,17 @@ def test_solid_centre_line_keeps_the_offsets_but_the_map_decides() -> None:
     road, car = blocked_road()
     log = execute(road, Decision.OVERTAKE_LEFT, holder=car, town=town)
     assert log.status is SlowStatus.COMPLETED  # offered only for a standing car
+
+
+def test_a_warning_triangle_and_its_car_are_passed_as_one() -> None:
+    car = Body(49.0, 0.0, 0.0, 0.0)
+    triangle = Body(40.0, 0.0, 0.0, 0.0, 0.5, 0.5, ActorKind.STATIC)
+    oncoming = Body(70.0, 3.5, math.pi, 8.0)  # in view: it must pass first
+    ego = Ego(x=triangle.x - 0.25 - 6.0 - 2.3)
+    road = StraightRoad(ego=ego, bodies=[triangle, car, oncoming])
+    log = execute(road, Decision.OVERTAKE_LEFT, holder=triangle)
+    assert log.status is SlowStatus.COMPLETED, log.reason
+    assert road.ego.x - 2.3 > car.x + car.length / 2  # beyond the car itself
+    assert log.moved_before_s is not None and log.moved_before_s > 3.0
+    assert log.min_clearance[1] > 1.0  # kept out beside the car, not the triangle
+    assert min(log.min_clearance.values()) > 0.3
