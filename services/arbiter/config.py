@@ -178,6 +178,16 @@ class SlowSafetyConfig(ServiceConfig):
         default=12.0, gt=0.0, description="length of a full lane-width shift"
     )
     nudge_ramp_m: float = Field(default=6.0, gt=0.0)
+    min_room_m: float = Field(
+        default=2.5,
+        ge=0.0,
+        description="a sideways move needs this much room before the obstacle",
+    )
+    nose_m: float = Field(
+        default=0.8,
+        ge=0.0,
+        description="room kept straight ahead of the bumper, whatever the path",
+    )
     return_margin_m: float = Field(
         default=2.0,
         ge=0.0,

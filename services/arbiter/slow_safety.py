@@ -308,6 +308,12 @@ class SlowController:
             sh, _ = ref.project(*holder_xy)
             if sh > s0:
                 holder = Holder(sh - holder_length_m / 2, sh + holder_length_m / 2)
+        room = (holder.s_lo - s0 - HALF_LENGTH_M) if holder is not None else np.inf
+        if abs(target - o0) > 1.0 and room < self.cfg.min_room_m:
+            return (
+                f"the obstacle is {max(room, 0.0):.1f} m ahead: too close to "
+                "steer round"
+            )
         needs_clear = m.lateral in (
             Lateral.LANE_LEFT,
             Lateral.LANE_RIGHT,
@@ -532,6 +538,7 @@ class SlowController:
             constraints = [
                 x
                 for x in (
+                    self._nose_check(det, v),
                     emergency_gap(scene),
                     predicted_collision(scene),
                     idm_follow(scene),
@@ -545,17 +552,17 @@ class SlowController:
         chosen = binding(constraints)
         if chosen.rule in COLLISION_RULES:
             rule = f"slow_{chosen.rule.value}"
-            if v < 0.1 and v_cap > 0.0:
+        if run.phase is Phase.MOVE:
+            stuck = chosen.rule in COLLISION_RULES and v < 0.1 and v_cap > 0.0
+            if not stuck:
+                run.blocked_since_s = None
+            else:
                 if run.blocked_since_s is None:
                     run.blocked_since_s = sim_time_s
                 if sim_time_s - run.blocked_since_s >= c.blocked_abort_s:
                     return self._abort(
                         f"the way is closed for {c.blocked_abort_s:g} s", v
                     )
-            else:
-                run.blocked_since_s = None
-        elif run.phase is Phase.MOVE:
-            run.blocked_since_s = None
         accel = float(np.clip(chosen.accel_mps2, -self.rules_cfg.max_decel_mps2, 2.0))
         steer = self.lateral.steer(path, max(v, 1.0))
         here = float(offset_profile(knots, np.array([s_ego]))[0])
@@ -566,6 +573,23 @@ class SlowController:
             reason,
             v_cap,
             here,
+        )
+
+    def _nose_check(self, det: Detections, v: float) -> Constraint | None:
+        """Full brake for anything just ahead of the bumper, straight on: a
+        sharp turn sweeps the nose outside the path's corridor."""
+        c = self.cfg
+        nose = EgoPath(np.array([[0.0, 0.0], [HALF_LENGTH_M + c.nose_m, 0.0]]))
+        hit = occupancy(nose, det, (0.0,), EGO_WIDTH_M / 2 + c.clearance_m)[0]
+        if hit is None or hit.distance_m - HALF_LENGTH_M >= c.nose_m:
+            return None
+        if hit.speed_along_mps > v + 1.0:
+            return None
+        return Constraint(
+            Rule.EMERGENCY_GAP,
+            -self.rules_cfg.max_decel_mps2,
+            hit.detection,
+            full_brake=v > 0.3,
         )
 
     def _abort(self, reason: str, v: float) -> SlowResult:

@@ -36,8 +36,9 @@ from services.driving.map_codec import town_from_map
 from services.sim.expert import Expert
 
 PREFERENCE = (
-    Decision.OVERTAKE_LEFT,
     Decision.LANE_CHANGE_LEFT,
+    Decision.LANE_CHANGE_RIGHT,
+    Decision.OVERTAKE_LEFT,
     Decision.NUDGE_LEFT,
     Decision.PROCEED,
     Decision.HOLD,

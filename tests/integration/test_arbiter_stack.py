@@ -9,6 +9,8 @@ that derives its plans from the privileged truth, because the trained
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,8 +21,6 @@ from schemas.topics import ARBITER_STATE
 from services.common.procs import ProcessGroup
 from tests.conftest import zenoh_peer
 from tests.integration.arbiter_stack import drive, start_stack
-
-pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
 SHORT = RouteSpec(
     id="it-arbiter-short",
@@ -41,6 +41,8 @@ def group(tmp_path: Path) -> Iterator[ProcessGroup]:
         g.stop_all()
 
 
+@pytest.mark.slow
+@pytest.mark.zenoh
 def test_sim_planner_and_arbiter_processes_complete_a_route_in_lockstep(
     router_endpoint: str, group: ProcessGroup
 ) -> None:
@@ -62,3 +64,30 @@ def test_sim_planner_and_arbiter_processes_complete_a_route_in_lockstep(
     driven = record.meta.duration_game
     assert lead["mode_time_s"]["e2e"] > 0.9 * driven, lead["mode_time_s"]
     assert state is not None and state.active_rule and state.live_workers == 0
+
+
+def run_lead(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "services.lead", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+@pytest.mark.parametrize(
+    ("override", "problem"),
+    [
+        ("handoff.wait_threshold_s=-1", "wait_threshold_s"),
+        ("no_such_setting=1", "no_such_setting"),
+    ],
+)
+def test_lead_arbiter_refuses_bad_settings(override: str, problem: str) -> None:
+    result = run_lead("arbiter", "--no-llm", "--set", override)
+    assert result.returncode == 2
+    assert problem in result.stderr
+
+
+def test_lead_arbiter_is_a_command() -> None:
+    assert "  arbiter" in run_lead("--help").stdout
+    assert "--no-llm" in run_lead("arbiter", "--help").stdout

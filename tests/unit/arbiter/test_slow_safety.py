@@ -120,7 +120,7 @@ def test_overtake_aborts_when_the_oncoming_lane_stays_closed() -> None:
 
 def test_lane_change_waits_for_a_car_beside_then_completes() -> None:
     town = straight_town(same_direction_right=True)
-    beside = Body(20.0, -3.5, 0.0, 2.0)
+    beside = Body(20.0, -3.5, 0.0, 4.0)
     road, car = blocked_road(beside)
     log = execute(road, Decision.LANE_CHANGE_RIGHT, holder=car, town=town)
     assert log.status is SlowStatus.COMPLETED, log.reason
@@ -205,3 +205,20 @@ def test_a_warning_triangle_and_its_car_are_passed_as_one() -> None:
     assert log.moved_before_s is not None and log.moved_before_s > 3.0
     assert log.min_clearance[1] > 1.0  # kept out beside the car, not the triangle
     assert min(log.min_clearance.values()) > 0.3
+
+
+def test_no_sideways_move_when_the_obstacle_is_too_close_to_steer_round() -> None:
+    car = Body(40.0, 0.0, 0.0, 0.0)
+    road = StraightRoad(ego=Ego(x=car.x - car.length / 2 - 1.0 - 2.3), bodies=[car])
+    e = road.ego
+    error = SlowController(CFG).start(
+        Decision.OVERTAKE_LEFT,
+        town=straight_town(),
+        pose=(e.x, e.y, e.yaw),
+        route_xy=np.array([[0.0, 0.0], [400.0, 0.0]]),
+        plan=road.plan(),
+        holder_xy=(car.x, car.y),
+        holder_length_m=car.length,
+        sim_time_s=0.0,
+    )
+    assert "too close to steer round" in error
