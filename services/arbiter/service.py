@@ -88,6 +88,8 @@ MAX_AGE_S = 999.0
 DEFER_GRACE_S = 1.0
 """Declared wait beyond the query deadline, for the real command to arrive."""
 REALTIME_PLAN_WAIT_S = 0.03
+FUTURE_PLAN_S = 0.5
+"""A plan this far ahead of the newest frame belongs to another run."""
 
 _COL = {name: i for i, name in enumerate(OBJECT_COLUMNS)}
 BRAKE = Actuation(steer=0.0, throttle=0.0, brake=1.0)
@@ -309,6 +311,8 @@ class ArbiterService:
         from a later tick: that is a leftover of an earlier run)."""
         if plan is None or (lockstep and plan.tick > frame.tick):
             return
+        if plan.sim_time_s > frame.sim_time_s + FUTURE_PLAN_S:
+            return  # ahead of the world's clock: left over from another run
         if self.plan is None or plan.tick >= self.plan.tick:
             self.plan = plan
 
