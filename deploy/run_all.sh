@@ -9,18 +9,18 @@
 #   LEAD_OUT     results folder (default runs/run_all-<time>)
 #   LEAD_PORT    router port on 127.0.0.1 (default: a free one)
 set -euo pipefail
-source "$(dirname "${BASH_SOURCE[0]}")/_venv.sh"
-lead_ensure_venv
-cd "$ROOT"
-
-PY="$VENV/bin/python"
-ROUTES="${LEAD_ROUTES:-routes/dev.yaml}"
 AGENT="${LEAD_AGENT:-expert}"
 WORKERS="${LEAD_WORKERS:-2}"
 case "$AGENT" in
   expert|ad|lead) ;;
   *) echo "LEAD_AGENT must be expert, ad or lead (not '$AGENT')" >&2; exit 2 ;;
 esac
+source "$(dirname "${BASH_SOURCE[0]}")/_venv.sh"
+lead_ensure_venv
+cd "$ROOT"
+
+PY="$VENV/bin/python"
+ROUTES="${LEAD_ROUTES:-routes/dev.yaml}"
 OUT="${LEAD_OUT:-runs/run_all-$(date +%Y%m%d-%H%M%S)}"
 PORT="${LEAD_PORT:-$("$PY" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}"
 ENDPOINT="tcp/127.0.0.1:$PORT"
