@@ -1,4 +1,4 @@
-"""Generate the shipped route files (deterministic; the YAML is committed).
+"""Generate route files: the shipped ones, and random sets.
 
 ``python -m services.sim.route_tool --out routes`` writes
 ``leaderboard_v1.yaml`` (26 routes over the seven towns, 0.4-2.5 km, with
@@ -7,11 +7,19 @@ two-way stretches, junction scenarios before the right kind of junction)
 and ``ablation_long.yaml`` (``town01-long``, ``town02-long``,
 ``town04-long`` with more edge cases as they go, as in the paper's
 ablation). Run it again after changing a town and review the diff.
+
+``python -m services.sim.route_tool random --count N --seed S --out FILE``
+writes N random routes (:func:`random_routes`): procedural towns of any
+seed and the named towns, 20-70 vehicles, 0-30 pedestrians, parked cars
+and 1-3 scenarios of mixed types per route, each placed where its
+geometry allows. The same seed gives the same file; data collection
+draws its routes from the same function.
 """
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,9 +30,9 @@ from schemas.route import RouteSpec, ScenarioSpec, ScenarioType, TrafficSpec
 from schemas.sim import JunctionControl, TurnKind
 from services.driving.road import Town
 from services.driving.route import PlannedRoute, RouteError, plan_route
-from services.sim.world.towns import load_town
+from services.sim.world.towns import NAMED_TOWNS, load_town
 
-__all__ = ["generate", "main"]
+__all__ = ["RandomRouteSettings", "generate", "main", "random_routes"]
 
 T = ScenarioType
 MIN_SPACING_M = 130.0
@@ -171,6 +179,75 @@ def _walk(town: Town, rng: np.random.Generator, target_m: float) -> list[str]:
     return path
 
 
+def _place(
+    kinds: list[ScenarioType],
+    marks: _Marks,
+    town: Town,
+    length_m: float,
+    rng: np.random.Generator,
+    limit: int | None = None,
+) -> list[ScenarioSpec]:
+    """Scenarios of ``kinds`` (in order) at trigger points their geometry allows.
+
+    A kind without a valid spot, at least ``MIN_SPACING_M`` from the ones
+    already placed, is left out; with ``limit`` it stops after that many.
+    """
+    placed: list[ScenarioSpec] = []
+    for kind in kinds:
+        if limit is not None and len(placed) >= limit:
+            break
+        taken = [p.trigger_m for p in placed]
+        options = [
+            d
+            for d in _candidates(kind, marks, town)
+            if d >= START_CLEAR_M
+            and d < length_m - 60.0
+            and all(abs(d - t) >= MIN_SPACING_M for t in taken)
+        ]
+        if options:
+            d = options[int(rng.integers(0, len(options)))]
+            placed.append(
+                ScenarioSpec(
+                    id=f"{kind.value}-{len(placed)}",
+                    type=kind,
+                    trigger_m=round(d, 1),
+                )
+            )
+    return sorted(placed, key=lambda p: p.trigger_m)
+
+
+def _search(
+    town: Town,
+    rng: np.random.Generator,
+    length_m: tuple[float, float],
+    tries: int,
+    spec_of: Callable[[list[str]], RouteSpec],
+    place: Callable[[_Marks, float], list[ScenarioSpec]],
+    enough: int,
+) -> tuple[int, RouteSpec] | None:
+    """Random walks until one plans within ``length_m`` with ``enough``
+    scenarios placed; the walk that placed most, with that count."""
+    best: tuple[int, RouteSpec] | None = None
+    for _ in range(tries):
+        target = float(rng.uniform(*length_m))
+        path = _walk(town, rng, target / 0.9)
+        if len(path) < 2:
+            continue
+        spec = spec_of(path)
+        try:
+            planned = plan_route(town, spec)
+        except RouteError:
+            continue
+        if not length_m[0] <= planned.length_m <= length_m[1]:
+            continue
+        placed = place(_marks(town, planned), planned.length_m)
+        if best is None or len(placed) > best[0]:
+            best = (len(placed), spec.model_copy(update={"scenarios": placed}))
+        if len(placed) >= enough:
+            break
+    return best
+
+
 def _route(
     town_name: str,
     route_id: str,
@@ -181,57 +258,150 @@ def _route(
 ) -> RouteSpec:
     town = load_town(town_name)
     rng = np.random.default_rng(seed)
-    best: tuple[int, RouteSpec] | None = None
-    for _ in range(400):
-        target = float(rng.uniform(*length_m))
-        path = _walk(town, rng, target / 0.9)
-        if len(path) < 2:
-            continue
-        spec = RouteSpec(
+    best = _search(
+        town,
+        rng,
+        length_m,
+        400,
+        lambda path: RouteSpec(
             id=route_id,
             town=town_name,
             path=path,
             start_frac=0.1,
             end_frac=0.8,
             traffic=traffic,
-        )
-        try:
-            planned = plan_route(town, spec)
-        except RouteError:
-            continue
-        if not length_m[0] <= planned.length_m <= length_m[1]:
-            continue
-        marks = _marks(town, planned)
-        placed: list[ScenarioSpec] = []
-        for kind in wishes:
-            taken = [p.trigger_m for p in placed]
-            options = [
-                d
-                for d in _candidates(kind, marks, town)
-                if d >= START_CLEAR_M
-                and d < planned.length_m - 60.0
-                and all(abs(d - t) >= MIN_SPACING_M for t in taken)
-            ]
-            if options:
-                d = options[int(rng.integers(0, len(options)))]
-                placed.append(
-                    ScenarioSpec(
-                        id=f"{kind.value}-{len(placed)}",
-                        type=kind,
-                        trigger_m=round(d, 1),
-                    )
-                )
-        candidate = spec.model_copy(
-            update={"scenarios": sorted(placed, key=lambda p: p.trigger_m)}
-        )
-        score = len(placed)
-        if best is None or score > best[0]:
-            best = (score, candidate)
-        if score == len(wishes):
-            break
+        ),
+        lambda marks, length: _place(wishes, marks, town, length, rng),
+        len(wishes),
+    )
     if best is None:
         raise RuntimeError(f"no route found for {route_id}")
     return best[1]
+
+
+PROCEDURAL = "procedural"
+"""Town name of a procedural town (its seed goes into ``town_seed``)."""
+
+
+@dataclass(frozen=True)
+class RandomRouteSettings:
+    """Ranges a random route set is drawn from (both ends inclusive)."""
+
+    length_m: tuple[float, float] = (400.0, 1500.0)
+    vehicles: tuple[int, int] = (20, 70)
+    pedestrians: tuple[int, int] = (0, 30)
+    parked: tuple[int, int] = (5, 40)
+    """Parked cars at kerbs (capped by the town's parking spots)."""
+    scenarios: tuple[int, int] = (1, 3)
+    procedural_share: float = 0.5
+    """Share of routes in procedural towns when both kinds are allowed."""
+    procedural_seeds: tuple[int, int] = (100, 99_999)
+    """Range of procedural town seeds (below 100 is left to hand-made sets)."""
+
+
+def _draw_town(
+    rng: np.random.Generator, towns: Sequence[str], settings: RandomRouteSettings
+) -> tuple[str, int | None]:
+    named = [t for t in towns if t != PROCEDURAL]
+    procedural = PROCEDURAL in towns
+    if procedural and (not named or rng.random() < settings.procedural_share):
+        lo, hi = settings.procedural_seeds
+        return PROCEDURAL, int(rng.integers(lo, hi + 1))
+    return named[int(rng.integers(0, len(named)))], None
+
+
+def _random_route(
+    route_id: str,
+    town_name: str,
+    town_seed: int | None,
+    kinds: list[ScenarioType],
+    settings: RandomRouteSettings,
+    rng: np.random.Generator,
+) -> RouteSpec | None:
+    """One random route in one town; None when the town offers no route."""
+    town = load_town(town_name, town_seed)
+    lo, hi = settings.vehicles
+    traffic = TrafficSpec(
+        vehicles=int(rng.integers(lo, hi + 1)),
+        pedestrians=int(
+            rng.integers(settings.pedestrians[0], settings.pedestrians[1] + 1)
+        ),
+        parked=int(rng.integers(settings.parked[0], settings.parked[1] + 1)),
+    )
+    want = int(rng.integers(settings.scenarios[0], settings.scenarios[1] + 1))
+
+    def spec_of(path: list[str]) -> RouteSpec:
+        return RouteSpec(
+            id=route_id,
+            town=town_name,
+            town_seed=town_seed,
+            path=path,
+            start_frac=round(float(rng.uniform(0.05, 0.3)), 2),
+            end_frac=round(float(rng.uniform(0.6, 0.9)), 2),
+            traffic=traffic,
+        )
+
+    def place(marks: _Marks, length: float) -> list[ScenarioSpec]:
+        order = [kinds[int(k)] for k in rng.permutation(len(kinds))]
+        return _place(order, marks, town, length, rng, want)
+
+    best = _search(town, rng, settings.length_m, 200, spec_of, place, want)
+    if best is None or best[0] < settings.scenarios[0]:
+        return None
+    return best[1]
+
+
+def random_routes(
+    count: int,
+    seed: int,
+    *,
+    towns: Sequence[str] = (*NAMED_TOWNS, PROCEDURAL),
+    exclude_types: Sequence[ScenarioType] = (),
+    settings: RandomRouteSettings | None = None,
+    prefix: str = "rand",
+) -> list[RouteSpec]:
+    """``count`` random routes, the same for the same arguments.
+
+    Towns are drawn from ``towns`` (``"procedural"`` stands for a procedural
+    town of a random seed); each route gets random traffic within the
+    ``settings`` ranges and 1-3 scenarios of distinct types (none of
+    ``exclude_types``), each at a trigger point its geometry allows (the
+    candidate rules of the shipped files). A town that yields no route with
+    a scenario is replaced by another draw. Ids are
+    ``<prefix><seed>-<index>-<town>``.
+    """
+    if count < 0:
+        raise ValueError("count must be >= 0")
+    if not towns:
+        raise ValueError("towns must name at least one town")
+    unknown = sorted(set(towns) - {*NAMED_TOWNS, PROCEDURAL})
+    if unknown:
+        raise ValueError(f"unknown towns: {', '.join(unknown)}")
+    settings = settings or RandomRouteSettings()
+    kinds = [k for k in ScenarioType if k not in set(exclude_types)]
+    if not kinds and settings.scenarios[0] > 0:
+        raise ValueError("every scenario type is excluded")
+    rng = np.random.default_rng(seed)
+    routes: list[RouteSpec] = []
+    misses = 0
+    while len(routes) < count:
+        town_name, town_seed = _draw_town(rng, towns, settings)
+        label = town_name if town_seed is None else f"p{town_seed}"
+        route = _random_route(
+            f"{prefix}{seed}-{len(routes):04d}-{label}",
+            town_name,
+            town_seed,
+            kinds,
+            settings,
+            rng,
+        )
+        if route is not None:
+            routes.append(route)
+            continue
+        misses += 1
+        if misses > 20 + 5 * count:
+            raise RuntimeError(f"no random route found after {misses} tries")
+    return routes
 
 
 _LEADERBOARD: list[tuple[str, list[list[ScenarioType]], TrafficSpec]] = [
@@ -376,16 +546,69 @@ def generate() -> dict[str, dict]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _dump_yaml(path: Path, data: dict) -> None:
+    path.write_text(yaml.safe_dump(data, sort_keys=False, width=100))
+
+
+def _random_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m services.sim.route_tool", description=__doc__
+        prog="python -m services.sim.route_tool random",
+        description="Write a random route set (see random_routes).",
+    )
+    parser.add_argument("--count", type=int, required=True)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True, help="YAML file to write")
+    parser.add_argument(
+        "--towns",
+        default=",".join((*NAMED_TOWNS, PROCEDURAL)),
+        help="comma-separated town names ('procedural' for procedural towns)",
+    )
+    parser.add_argument(
+        "--exclude",
+        default="",
+        help="comma-separated scenario types to leave out",
+    )
+    args = parser.parse_args(argv)
+    try:
+        towns = [t for t in args.towns.split(",") if t]
+        exclude = [ScenarioType(t) for t in args.exclude.split(",") if t]
+        routes = random_routes(
+            args.count, args.seed, towns=towns, exclude_types=exclude
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    _dump_yaml(
+        args.out,
+        {
+            "version": 1,
+            "description": f"{args.count} random routes (seed {args.seed}); "
+            "generated by services.sim.route_tool random",
+            "routes": [r.model_dump(mode="json", exclude_none=True) for r in routes],
+        },
+    )
+    procedural = sum(r.town == PROCEDURAL for r in routes)
+    print(f"{args.out}: {len(routes)} routes ({procedural} in procedural towns)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "random":
+        return _random_main(argv[1:])
+    parser = argparse.ArgumentParser(
+        prog="python -m services.sim.route_tool",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--out", type=Path, default=Path("routes"))
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     for name, data in generate().items():
         path = args.out / name
-        path.write_text(yaml.safe_dump(data, sort_keys=False, width=100))
+        _dump_yaml(path, data)
         print(f"{path}: {len(data['routes'])} routes")
     return 0
 
