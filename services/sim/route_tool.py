@@ -32,7 +32,14 @@ from services.driving.road import Town
 from services.driving.route import PlannedRoute, RouteError, plan_route
 from services.sim.world.towns import NAMED_TOWNS, load_town
 
-__all__ = ["RandomRouteSettings", "generate", "main", "random_routes"]
+__all__ = [
+    "PROCEDURAL",
+    "RandomRouteSettings",
+    "generate",
+    "main",
+    "random_route",
+    "random_routes",
+]
 
 T = ScenarioType
 MIN_SPACING_M = 130.0
@@ -351,6 +358,46 @@ def _random_route(
     return best[1]
 
 
+def random_route(
+    seed: int,
+    index: int,
+    *,
+    towns: Sequence[str] = (*NAMED_TOWNS, PROCEDURAL),
+    exclude_types: Sequence[ScenarioType] = (),
+    settings: RandomRouteSettings | None = None,
+    prefix: str = "rand",
+) -> RouteSpec:
+    """Route ``index`` of the random set ``seed`` (see :func:`random_routes`).
+
+    Each route has its own generator (seeded by ``seed`` and ``index``), so
+    any route of a set is made without the ones before it.
+    """
+    if not towns:
+        raise ValueError("towns must name at least one town")
+    unknown = sorted(set(towns) - {*NAMED_TOWNS, PROCEDURAL})
+    if unknown:
+        raise ValueError(f"unknown towns: {', '.join(unknown)}")
+    settings = settings or RandomRouteSettings()
+    kinds = [k for k in ScenarioType if k not in set(exclude_types)]
+    if not kinds and settings.scenarios[0] > 0:
+        raise ValueError("every scenario type is excluded")
+    rng = np.random.default_rng([seed, index])
+    for _ in range(25):
+        town_name, town_seed = _draw_town(rng, towns, settings)
+        label = town_name if town_seed is None else f"p{town_seed}"
+        route = _random_route(
+            f"{prefix}{seed}-{index:04d}-{label}",
+            town_name,
+            town_seed,
+            kinds,
+            settings,
+            rng,
+        )
+        if route is not None:
+            return route
+    raise RuntimeError(f"no random route found for seed {seed}, index {index}")
+
+
 def random_routes(
     count: int,
     seed: int,
@@ -372,36 +419,17 @@ def random_routes(
     """
     if count < 0:
         raise ValueError("count must be >= 0")
-    if not towns:
-        raise ValueError("towns must name at least one town")
-    unknown = sorted(set(towns) - {*NAMED_TOWNS, PROCEDURAL})
-    if unknown:
-        raise ValueError(f"unknown towns: {', '.join(unknown)}")
-    settings = settings or RandomRouteSettings()
-    kinds = [k for k in ScenarioType if k not in set(exclude_types)]
-    if not kinds and settings.scenarios[0] > 0:
-        raise ValueError("every scenario type is excluded")
-    rng = np.random.default_rng(seed)
-    routes: list[RouteSpec] = []
-    misses = 0
-    while len(routes) < count:
-        town_name, town_seed = _draw_town(rng, towns, settings)
-        label = town_name if town_seed is None else f"p{town_seed}"
-        route = _random_route(
-            f"{prefix}{seed}-{len(routes):04d}-{label}",
-            town_name,
-            town_seed,
-            kinds,
-            settings,
-            rng,
+    return [
+        random_route(
+            seed,
+            i,
+            towns=towns,
+            exclude_types=exclude_types,
+            settings=settings,
+            prefix=prefix,
         )
-        if route is not None:
-            routes.append(route)
-            continue
-        misses += 1
-        if misses > 20 + 5 * count:
-            raise RuntimeError(f"no random route found after {misses} tries")
-    return routes
+        for i in range(count)
+    ]
 
 
 _LEADERBOARD: list[tuple[str, list[list[ScenarioType]], TrafficSpec]] = [

@@ -10,7 +10,7 @@ import pytest
 
 from schemas.route import ScenarioType
 from services.driving.route import plan_route
-from services.sim.route_tool import main, random_routes
+from services.sim.route_tool import main, random_route, random_routes
 from services.sim.routes_file import check_routes, load_routes
 from services.sim.world.towns import NAMED_TOWNS, load_town
 
@@ -72,3 +72,7 @@ def test_cli_writes_a_route_file_that_validates(tmp_path: Path, capsys) -> None:
     check_routes(loaded, out)
     assert loaded.routes == random_routes(3, 11)
     assert "3 routes" in capsys.readouterr().out
+
+
+def test_any_route_of_a_set_is_made_alone(routes) -> None:
+    assert random_route(7, 4) == routes[4]
