@@ -24,6 +24,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.eval.main",
         "drive every route of a file and score it like Leaderboard 1.0",
     ),
+    "record": (
+        "services.viz.record_main",
+        "write a running stack's run to an MCAP file",
+    ),
+    "view": ("services.viz.view_main", "serve a running stack live to Foxglove"),
     "bench": (
         "services.eval.bench",
         "print this machine's performance figures as JSON",
