@@ -242,6 +242,7 @@ class Bridge:
         self._static: dict[str, Any] = {}
         self._republish = False
         self._infractions = 0
+        self._last_ended: tuple[str, int] | None = None
         self.route_ended = threading.Event()
         """Set at each ``route_ended`` event (clear it to wait for the next)."""
         topics: list[Any] = [TRUTH, PLAN, ARBITER_STATE, DECISIONS, EVENTS]
@@ -451,8 +452,11 @@ class Bridge:
         ):
             self._infractions += 1
         if event.kind is EventKind.ROUTE_ENDED:
-            self.stats.routes_ended += 1
-            self.route_ended.set()
+            ended = (event.route_id, self.timeline.segments)
+            if ended != self._last_ended:  # the world may report an end twice
+                self._last_ended = ended
+                self.stats.routes_ended += 1
+                self.route_ended.set()
 
     # -- lifecycle ----------------------------------------------------------------
     def close(self, timeout_s: float = 10.0) -> BridgeStats:

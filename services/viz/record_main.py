@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from services.common.cli import (
@@ -35,6 +36,7 @@ def _record(args: argparse.Namespace, shutdown: Shutdown) -> int:
     if args.out.exists() and not args.overwrite:
         print(f"lead record: {args.out} exists (give --overwrite)", file=sys.stderr)
         return EXIT_CONFIG
+    cpu_start_s = time.process_time()
     bus = ZenohBus(zenoh_settings_from_args(args), run=args.run)
     try:
         recorder = Recorder(
@@ -54,6 +56,8 @@ def _record(args: argparse.Namespace, shutdown: Shutdown) -> int:
     finally:
         bus.close()
     total = sum(stats.logged.values())
+    ticks = stats.received["truth"]
+    cpu_ms = 1e3 * (time.process_time() - cpu_start_s) / max(ticks, 1)
     _log.info(
         "recording finished",
         path=str(args.out),
@@ -62,10 +66,13 @@ def _record(args: argparse.Namespace, shutdown: Shutdown) -> int:
         routes=stats.routes_ended,
         dropped=stats.dropped,
         failed=stats.failed,
+        ticks=ticks,
+        cpu_ms_per_tick=round(cpu_ms, 2),
     )
     print(
-        f"{args.out}: {total} messages, {stats.routes_ended} route(s) ended, "
-        f"{stats.dropped} dropped, {stats.failed} failed ({why})",
+        f"{args.out}: {total} messages over {ticks} world ticks "
+        f"({cpu_ms:.2f} ms CPU per tick), {stats.routes_ended} route(s) ended, "
+        f"{stats.dropped} dropped, {stats.failed} failed (stopped by {why})",
         flush=True,
     )
     return 0

@@ -213,3 +213,15 @@ def test_record_until_stops_on_route_end_duration_or_signal(net, sim, drive, tmp
     finally:
         recorder.close()
     json.dumps(recorder.stats.logged)
+
+
+def test_a_route_end_reported_twice_counts_once(net, sim, drive, tmp_path):
+    recorder = Recorder(FakeBus(net, run=RUN), tmp_path / "a.mcap", origin_ns=ORIGIN)
+    play(sim, drive)
+    sim.publish(EVENTS, make_event(EventKind.ROUTE_ENDED, 0.6, message="Completed"))
+    assert poll_until(lambda: recorder.bridge.stats.received["events"] == 4, 10.0)
+    assert recorder.bridge.stats.routes_ended == 1
+    sim.publish(EVENTS, make_event(EventKind.ROUTE_STARTED, 0.0, route_id="next"))
+    sim.publish(EVENTS, make_event(EventKind.ROUTE_ENDED, 9.0, route_id="next"))
+    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 2, 10.0)
+    recorder.close()
