@@ -19,7 +19,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Self
 
 import foxglove
 import numpy as np
@@ -57,7 +57,7 @@ from services.common.log import RateLimiter, get_logger
 from services.viz import scene
 from services.viz.clock import Timeline
 
-__all__ = ["CHANNELS", "Bridge", "BridgeStats"]
+__all__ = ["CHANNELS", "Bridge", "BridgeSink", "BridgeStats"]
 
 _log = get_logger(__name__)
 
@@ -194,7 +194,7 @@ class BridgeStats:
     maps: int = 0
     """HD maps fetched."""
     cpu_s: float = 0.0
-    """CPU time the bridge's thread spent converting and logging."""
+    """CPU time of the bridge's thread (converting and logging), set on close."""
 
 
 class Bridge:
@@ -293,6 +293,7 @@ class Bridge:
                     static = {}
                 item = self._queue.popleft() if self._queue else None
                 if item is None and self._closing and not static:
+                    self.stats.cpu_s = time.thread_time()
                     return
             for sub in self._subs:
                 if sub.topic.qos.delivery is Delivery.FIFO:
@@ -305,7 +306,6 @@ class Bridge:
     def _handle(self, name: str, message: Any) -> None:
         if name != MAP_REPLY:
             self.stats.received[name] += 1
-        started = time.thread_time()
         try:
             if isinstance(message, WorldTruth):
                 self._truth(message)
@@ -323,8 +323,6 @@ class Bridge:
                 self._map_reply(message)
         except Exception as exc:
             self._failed(name, exc)
-        finally:
-            self.stats.cpu_s += time.thread_time() - started
 
     def watched(self, topic: str) -> bool:
         """Whether some sink (a file, a connected viewer) takes ``topic`` now."""
@@ -365,8 +363,8 @@ class Bridge:
         self._emit(topic, lambda: value, ns)
 
     def _truth(self, truth: WorldTruth) -> None:
-        ns = self.timeline.log_time_ns(truth.sim_time_s, truth.route_id)
-        key = (truth.route_id, self.timeline.segments)
+        ns = self.timeline.log_time_ns(truth.sim_time_s, truth.route_id, "truth")
+        key = (truth.route_id, self.timeline.segment_of("truth"))
         if key != self._route_key:
             self._route_key, self._route_ns = key, ns
             self._map, self._lamps, self._signals = None, None, None
@@ -424,7 +422,9 @@ class Bridge:
         self._emit_static("/map/route", lambda: scene.route_scene(lanes, data, ns), ns)
 
     def _sensors(self, frame: SensorFrame) -> None:
-        ns = self.timeline.log_time_ns(frame.sim_time_s, frame.route_id or None)
+        ns = self.timeline.log_time_ns(
+            frame.sim_time_s, frame.route_id or None, "sensors"
+        )
         self._emit("/sensors/lidar_bev", lambda: scene.bev_image(frame, ns), ns)
         self._emit("/sensors/cameras", lambda: scene.camera_image(frame, ns), ns)
         self._emit("/sensors/ego", lambda: scene.sensor_state(frame), ns)
@@ -444,7 +444,7 @@ class Bridge:
         self._emit("/log", lambda: scene.decision_log(record, ns), ns)
 
     def _event(self, event: SimEvent) -> None:
-        ns = self.timeline.log_time_ns(event.sim_time_s, event.route_id)
+        ns = self.timeline.log_time_ns(event.sim_time_s, event.route_id, "events")
         self._emit("/log", lambda: scene.event_log(event, ns), ns)
         index = self._infractions
         if self._emit(
@@ -452,7 +452,7 @@ class Bridge:
         ):
             self._infractions += 1
         if event.kind is EventKind.ROUTE_ENDED:
-            ended = (event.route_id, self.timeline.segments)
+            ended = (event.route_id, self.timeline.segment_of("events"))
             if ended != self._last_ended:  # the world may report an end twice
                 self._last_ended = ended
                 self.stats.routes_ended += 1
@@ -471,3 +471,33 @@ class Bridge:
             _log.warning("bridge did not finish its queue", queued=len(self._queue))
         self._channels.close()
         return self.stats
+
+
+class BridgeSink:
+    """A bridge and the Foxglove sink it feeds, closed together (once).
+
+    Subclasses set ``self.bridge`` and implement :meth:`_close_sink`.
+    """
+
+    bridge: Bridge
+    _final: BridgeStats | None = None
+
+    @property
+    def stats(self) -> BridgeStats:
+        return self._final or self.bridge.stats
+
+    def _close_sink(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> BridgeStats:
+        """Stop following the bus, log what is queued, then close the sink."""
+        if self._final is None:
+            self._final = self.bridge.close()
+            self._close_sink()
+        return self._final
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

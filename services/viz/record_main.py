@@ -6,6 +6,7 @@ decisions and events, and writes them with Foxglove's well-known schemas
 (open the file in Foxglove; nothing to set up). It stops at the end of the
 ``--routes``-th route (default 1; 0 records until stopped), after
 ``--duration`` seconds, or on Ctrl-C / SIGTERM, and always finishes the file.
+A Foxglove layout for it is written beside it (``run.layout.json``).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from services.common.cli import (
     zenoh_settings_from_args,
 )
 from services.common.log import get_logger
+from services.viz.layout import write_layout
 from services.viz.recorder import Recorder, record_until
 
 __all__ = ["main"]
@@ -46,7 +48,8 @@ def _record(args: argparse.Namespace, shutdown: Shutdown) -> int:
             overwrite=args.overwrite,
             metadata={"routes": str(args.routes), "duration_s": str(args.duration)},
         )
-        print(f"record ready {args.out}", flush=True)
+        layout = write_layout(args.out.with_suffix(".layout.json"))
+        print(f"record ready {args.out} (Foxglove layout: {layout})", flush=True)
         try:
             why = record_until(
                 recorder, shutdown.event, duration_s=args.duration, routes=args.routes

@@ -10,21 +10,21 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
-from types import TracebackType
 
 import foxglove
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from services.common.bus import Bus
-from services.viz.bridge import Bridge, BridgeStats
+from services.viz.bridge import Bridge, BridgeSink
 
 __all__ = ["Recorder", "record_until"]
 
 
-class Recorder:
+class Recorder(BridgeSink):
     """Writes everything a :class:`~services.viz.bridge.Bridge` logs to ``path``.
 
-    The file is a valid MCAP (summary, indexes) once :meth:`close` returns.
+    The file is a valid MCAP (summary, indexes) once :meth:`close` returns;
+    use it as a context manager or call :meth:`close`.
     ``overwrite=False`` refuses to replace an existing file.
     """
 
@@ -60,30 +60,16 @@ class Recorder:
                 **(metadata or {}),
             },
         )
-        self.bridge = Bridge(bus, self.context, sensors=sensors, origin_ns=origin_ns)
-        self._stats: BridgeStats | None = None
-
-    @property
-    def stats(self) -> BridgeStats:
-        return self._stats or self.bridge.stats
-
-    def close(self) -> BridgeStats:
-        """Stop following the bus, write what is queued, finish the file."""
-        if self._stats is None:
-            self._stats = self.bridge.close()
+        try:
+            self.bridge = Bridge(
+                bus, self.context, sensors=sensors, origin_ns=origin_ns
+            )
+        except Exception:
             self._writer.close()
-        return self._stats
+            raise
 
-    def __enter__(self) -> Recorder:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
+    def _close_sink(self) -> None:
+        self._writer.close()
 
 
 def record_until(

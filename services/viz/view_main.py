@@ -9,6 +9,7 @@ WebSocket -> ``ws://127.0.0.1:8765``. Stops on Ctrl-C / SIGTERM.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from services.common.cli import (
     Shutdown,
@@ -18,6 +19,7 @@ from services.common.cli import (
 )
 from services.common.errors import ConfigError
 from services.common.log import get_logger
+from services.viz.layout import write_layout
 from services.viz.viewer import Viewer
 
 __all__ = ["main"]
@@ -38,6 +40,8 @@ def _view(args: argparse.Namespace, shutdown: Shutdown) -> int:
             raise ConfigError(
                 f"cannot serve on {args.host}:{args.port}: {exc}"
             ) from exc
+        if args.layout is not None:
+            write_layout(args.layout)
         print(f"view ready {viewer.url}", flush=True)
         try:
             shutdown.wait()
@@ -66,6 +70,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-sensors",
         action="store_true",
         help="leave sim/sensors out (the world renders sensors only for listeners)",
+    )
+    p.add_argument(
+        "--layout",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="also write a Foxglove layout for these channels to this file",
     )
     add_bus_arguments(p)
     return p

@@ -10,14 +10,13 @@ the sim clock, so Foxglove's time follows the simulation.
 
 from __future__ import annotations
 
-from types import TracebackType
 from typing import Any
 
 import foxglove
 from foxglove.websocket import Capability
 
 from services.common.bus import Bus
-from services.viz.bridge import Bridge, BridgeStats
+from services.viz.bridge import Bridge, BridgeSink
 
 __all__ = ["STATIC_TOPICS", "Viewer"]
 
@@ -41,7 +40,7 @@ class _Listener:
         return None
 
 
-class Viewer:
+class Viewer(BridgeSink):
     """A live Foxglove view of ``bus``'s run on ``ws://host:port``.
 
     ``port=0`` picks a free port (read it from :attr:`port`).
@@ -79,7 +78,6 @@ class Viewer:
             self.server.stop()
             raise
         self._listener.bridge = self.bridge
-        self._stats: BridgeStats | None = None
 
     @property
     def port(self) -> int:
@@ -89,20 +87,5 @@ class Viewer:
     def url(self) -> str:
         return f"ws://{self.host}:{self.port}"
 
-    def close(self) -> BridgeStats:
-        """Stop following the bus and stop the server."""
-        if self._stats is None:
-            self._stats = self.bridge.close()
-            self.server.stop()
-        return self._stats
-
-    def __enter__(self) -> Viewer:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
+    def _close_sink(self) -> None:
+        self.server.stop()

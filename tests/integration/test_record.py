@@ -4,9 +4,12 @@ with the ``mcap`` reader."""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import json
 import signal
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,6 +17,7 @@ import pytest
 
 from schemas import AdminOp
 from schemas.route import RouteSpec, TrafficSpec
+from services.common.bus import Bus
 from services.common.procs import ProcessGroup
 from services.sim.config import SimConfig
 from services.sim.expert_main import ExpertAgent
@@ -37,11 +41,11 @@ ROUTE = RouteSpec(
 )
 
 
-@pytest.fixture
-def world(router_endpoint: str) -> Iterator[tuple[str, object, object]]:
-    """(run id, evaluator bus, expert-driving start function) on one router."""
-    run = f"rec{next(_runs)}"
-    sim_bus, agent_bus, eval_bus = (zenoh_peer(router_endpoint, run) for _ in range(3))
+@contextlib.contextmanager
+def expert_world(endpoint: str, run: str) -> Iterator[Bus]:
+    """The world service and the expert driving it on ``run``, in this
+    process over real Zenoh; yields the evaluator's bus."""
+    sim_bus, agent_bus, eval_bus = (zenoh_peer(endpoint, run) for _ in range(3))
     service = SimService(sim_bus, SimConfig(agent_wait_s=10.0))
     agent = ExpertAgent(agent_bus)
     stop = threading.Event()
@@ -50,7 +54,7 @@ def world(router_endpoint: str) -> Iterator[tuple[str, object, object]]:
     )
     thread.start()
     try:
-        yield run, eval_bus
+        yield eval_bus
     finally:
         stop.set()
         thread.join(5.0)
@@ -59,19 +63,35 @@ def world(router_endpoint: str) -> Iterator[tuple[str, object, object]]:
             bus.close()
 
 
+@pytest.fixture
+def world(router_endpoint: str) -> Iterator[tuple[str, Bus]]:
+    run = f"rec{next(_runs)}"
+    with expert_world(router_endpoint, run) as eval_bus:
+        yield run, eval_bus
+
+
+def start_record(group: ProcessGroup, run: str, endpoint: str, out: Path, *args: str):
+    recorder = group.start_lead(
+        "record", "record", "--out", str(out), "--run", run, "--connect", endpoint,
+        *args,
+    )  # fmt: skip
+    group.wait_ready(recorder, "record ready")
+    return recorder
+
+
+def start_route(eval_bus: Bus) -> None:
+    assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=ROUTE, seed=2).ok
+    assert admin(eval_bus, AdminOp.START).ok
+
+
 def test_lead_record_writes_a_route_that_reads_back(
     world, router_endpoint: str, tmp_path: Path
 ) -> None:
     run, eval_bus = world
     out = tmp_path / "run.mcap"
     with ProcessGroup(tmp_path / "logs") as group:
-        recorder = group.start_lead(
-            "record", "record", "--out", str(out), "--run", run,
-            "--connect", router_endpoint, "--log-json",
-        )  # fmt: skip
-        group.wait_ready(recorder, "record ready")
-        assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=ROUTE, seed=2).ok
-        assert admin(eval_bus, AdminOp.START).ok
+        recorder = start_record(group, run, router_endpoint, out, "--log-json")
+        start_route(eval_bus)
         wait_end(eval_bus, 120.0)
         record = admin(eval_bus, AdminOp.RESULTS).record
         assert recorder.proc.wait(timeout=60.0) == 0  # it stopped at the route end
@@ -108,6 +128,8 @@ def test_lead_record_writes_a_route_that_reads_back(
     assert last["route_id"] == ROUTE.id and last["route_progress_pct"] > 95.0
     assert rec.metadata["lead"]["run"] == run
     assert f"over {counts['/tf']} world ticks" in summary
+    layout = json.loads((tmp_path / "run.layout.json").read_text())
+    assert layout["content"]["type"] == "split"
 
 
 def test_lead_record_stops_cleanly_on_sigterm(
@@ -116,15 +138,8 @@ def test_lead_record_stops_cleanly_on_sigterm(
     run, eval_bus = world
     out = tmp_path / "part.mcap"
     with ProcessGroup(tmp_path / "logs") as group:
-        recorder = group.start_lead(
-            "record", "record", "--out", str(out), "--run", run,
-            "--connect", router_endpoint, "--routes", "0",
-        )  # fmt: skip
-        group.wait_ready(recorder, "record ready")
-        assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=ROUTE, seed=2).ok
-        assert admin(eval_bus, AdminOp.START).ok
-        import time
-
+        recorder = start_record(group, run, router_endpoint, out, "--routes", "0")
+        start_route(eval_bus)
         deadline = time.monotonic() + 60.0
         while admin(eval_bus, AdminOp.STATUS).status.sim_time_s < 3.0:
             assert time.monotonic() < deadline
@@ -133,5 +148,8 @@ def test_lead_record_stops_cleanly_on_sigterm(
         assert recorder.proc.wait(timeout=30.0) == 0
         admin(eval_bus, AdminOp.STOP)
     rec = read_recording(out)  # a finished file, with summary and statistics
-    assert rec.counts["/tf"] >= 40
-    assert "stopped by stop" in recorder.log_path.read_text()
+    ticks = rec.counts["/tf"]
+    assert ticks > 0 and rec.counts["/world/actors"] == ticks
+    assert rec.counts["/log"] == 1  # started, and no end: it was interrupted
+    summary = recorder.log_path.read_text()
+    assert f"over {ticks} world ticks" in summary and "stopped by stop" in summary

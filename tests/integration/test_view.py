@@ -6,7 +6,6 @@ from __future__ import annotations
 import base64
 import itertools
 import signal
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,13 +14,11 @@ from mcap.records import Schema
 from mcap_protobuf.decoder import DecoderFactory
 
 from schemas import AdminOp
+from services.common.bus import Bus
 from services.common.procs import ProcessGroup
-from services.sim.config import SimConfig
-from services.sim.expert_main import ExpertAgent
-from services.sim.service import SimService
 from services.viz.bridge import CHANNELS
-from tests.conftest import free_port, zenoh_peer
-from tests.integration.test_record import ROUTE
+from tests.conftest import free_port
+from tests.integration.test_record import expert_world, start_route
 from tests.integration.test_sim_service import admin
 from tests.unit.viz.ws_client import FoxgloveClient
 
@@ -31,24 +28,10 @@ _runs = itertools.count()
 
 
 @pytest.fixture
-def world(router_endpoint: str) -> Iterator[tuple[str, object]]:
+def world(router_endpoint: str) -> Iterator[tuple[str, Bus]]:
     run = f"view{next(_runs)}"
-    sim_bus, agent_bus, eval_bus = (zenoh_peer(router_endpoint, run) for _ in range(3))
-    service = SimService(sim_bus, SimConfig(agent_wait_s=10.0))
-    agent = ExpertAgent(agent_bus)
-    stop = threading.Event()
-    thread = threading.Thread(
-        target=lambda: [agent.step(0.1) for _ in iter(stop.is_set, True)], daemon=True
-    )
-    thread.start()
-    try:
+    with expert_world(router_endpoint, run) as eval_bus:
         yield run, eval_bus
-    finally:
-        stop.set()
-        thread.join(5.0)
-        service.close()
-        for bus in (sim_bus, agent_bus, eval_bus):
-            bus.close()
 
 
 def test_a_foxglove_client_sees_the_channels_then_live_messages(
@@ -68,8 +51,7 @@ def test_a_foxglove_client_sees_the_channels_then_live_messages(
             for topic, schema in CHANNELS.items():
                 assert client.channels[topic]["schemaName"] == schema
             client.subscribe("/world/actors", "/tf", "/log", "/map", "/sensors/cameras")
-            assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=ROUTE, seed=2).ok
-            assert admin(eval_bus, AdminOp.START).ok
+            start_route(eval_bus)
             assert client.wait(
                 lambda c: (
                     len(c.received("/world/actors")) >= 20

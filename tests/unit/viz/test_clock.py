@@ -9,38 +9,46 @@ from services.viz.clock import NS_PER_S, Timeline
 ORIGIN = 1_700_000_000 * NS_PER_S
 
 
+def ns(t_s: float) -> int:
+    return round(t_s * NS_PER_S)
+
+
 def test_within_a_route_log_time_is_origin_plus_sim_time() -> None:
     t = Timeline(ORIGIN)
-    assert t.log_time_ns(0.0, "r1") == ORIGIN
-    assert t.log_time_ns(12.35, "r1") == ORIGIN + 12_350_000_000
-    assert t.log_time_ns(12.3) == ORIGIN + 12_300_000_000  # a late plan keeps its time
-    assert t.segments == 1 and t.route == "r1"
+    assert t.log_time_ns(0.0, "r1", "truth") == ORIGIN
+    assert t.log_time_ns(12.35, "r1", "truth") == ORIGIN + ns(12.35)
+    assert t.log_time_ns(12.3) == ORIGIN + ns(12.3)  # a plan, a tick late
+    assert t.segments == 1 and t.route_of("truth") == "r1"
 
 
-def test_routes_follow_each_other_without_going_back_in_time() -> None:
+def test_a_lagging_stream_keeps_its_own_times() -> None:
+    t = Timeline(ORIGIN)
+    for k in range(60):  # truth runs 2 s ahead of the sensor frames
+        assert t.log_time_ns(k * 0.05, "r1", "truth") == ORIGIN + ns(k * 0.05)
+    assert t.log_time_ns(0.0, "r1", "sensors") == ORIGIN
+    assert t.log_time_ns(0.05, "r1", "sensors") == ORIGIN + ns(0.05)
+    assert t.segments == 1
+
+
+def test_routes_follow_each_other_and_late_streams_follow_into_them() -> None:
     t = Timeline(ORIGIN, gap_s=1.0)
-    end_1 = t.log_time_ns(30.0, "r1")
-    start_2 = t.log_time_ns(0.0, "r2")
-    assert start_2 == end_1 + NS_PER_S
-    assert t.log_time_ns(0.05) == start_2 + 50_000_000  # a plan of route 2
-    assert t.log_time_ns(4.0, "r2") == start_2 + 4 * NS_PER_S
+    end_1 = t.log_time_ns(30.0, "r1", "truth")
+    t.log_time_ns(29.0, "r1", "sensors")  # still route 1
+    start_2 = t.log_time_ns(0.0, "r2", "truth")
+    assert start_2 == end_1 + NS_PER_S and t.segments == 2
+    assert t.log_time_ns(29.95, "r1", "sensors") == ORIGIN + ns(29.95)
+    assert t.log_time_ns(0.0, "r2", "sensors") == start_2  # into route 2
+    assert t.log_time_ns(0.05) == start_2 + ns(0.05)  # a plan of route 2
     assert t.segments == 2
+    assert t.segment_of("truth") == t.segment_of("sensors") == 1
 
 
 def test_the_same_route_driven_again_starts_a_new_segment() -> None:
     t = Timeline(ORIGIN, gap_s=2.0)
-    end_1 = t.log_time_ns(20.0, "r1")
-    again = t.log_time_ns(0.0, "r1")
+    end_1 = t.log_time_ns(20.0, "r1", "truth")
+    again = t.log_time_ns(0.0, "r1", "truth")
     assert again == end_1 + 2 * NS_PER_S and t.segments == 2
-
-
-def test_a_message_without_route_opens_the_segment_the_next_route_id_adopts() -> None:
-    t = Timeline(ORIGIN)
-    end_1 = t.log_time_ns(20.0, "r1")
-    plan = t.log_time_ns(0.0)  # the next route's first plan, before its truth
-    truth = t.log_time_ns(0.0, "r2")
-    assert plan == truth == end_1 + NS_PER_S
-    assert t.segments == 2 and t.route == "r2"
+    assert t.log_time_ns(0.0, "r1", "events") == again  # a new stream joins it
 
 
 def test_bad_settings_are_refused() -> None:

@@ -225,3 +225,22 @@ def test_a_route_end_reported_twice_counts_once(net, sim, drive, tmp_path):
     sim.publish(EVENTS, make_event(EventKind.ROUTE_ENDED, 9.0, route_id="next"))
     assert poll_until(lambda: recorder.bridge.stats.routes_ended == 2, 10.0)
     recorder.close()
+
+
+def test_sensor_frames_arriving_late_keep_their_times(net, sim, drive, tmp_path):
+    path = tmp_path / "run.mcap"
+    recorder = Recorder(FakeBus(net, run=RUN), path, origin_ns=ORIGIN)
+    truths = drive.truths * 3  # 36 ticks of truth (ticks repeat: time is what counts)
+    for k, truth in enumerate(truths):
+        sim.publish(TRUTH, truth.model_copy(update={"tick": k, "sim_time_s": k * 0.05}))
+    for k, frame in enumerate(drive.sensors):  # 1.8 s of sim time behind
+        sim.publish(
+            SENSORS, frame.model_copy(update={"tick": k, "sim_time_s": k * 0.05})
+        )
+    sim.publish(EVENTS, make_event(EventKind.ROUTE_ENDED, 1.75))
+    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, 10.0)
+    recorder.close()
+    rec = read_recording(path)
+    assert rec.counts["/map"] == 1 and recorder.bridge.timeline.segments == 1
+    expected = [ORIGIN + round(k * 0.05 * NS_PER_S) for k in range(TICKS)]
+    assert [t for topic, t, _ in rec.messages if topic == "/sensors/ego"] == expected
