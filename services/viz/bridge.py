@@ -136,6 +136,8 @@ CHANNELS: dict[str, str] = {
 SENSOR_CHANNELS = ("/sensors/lidar_bev", "/sensors/cameras", "/sensors/ego")
 """Channels fed by ``sim/sensors`` (absent when sensors are not followed)."""
 
+TICK_STREAMS = frozenset({TRUTH.name, SENSORS.name, PLAN.name, ARBITER_STATE.name})
+"""Bus topics sent every tick: when the bridge falls behind, these are dropped."""
 MAP_REPLY = "map_reply"
 """Queue entry name of an answered map query."""
 MAP_TIMEOUT_S = 10.0
@@ -243,8 +245,6 @@ class Bridge:
         self._republish = False
         self._infractions = 0
         self._last_ended: tuple[str, int] | None = None
-        self.route_ended = threading.Event()
-        """Set at each ``route_ended`` event (clear it to wait for the next)."""
         topics: list[Any] = [TRUTH, PLAN, ARBITER_STATE, DECISIONS, EVENTS]
         if sensors:
             topics.insert(1, SENSORS)
@@ -263,13 +263,27 @@ class Bridge:
             with self._cond:
                 if self._closing:
                     return
-                if len(self._queue) >= self._depth:
-                    self._queue.popleft()
+                if len(self._queue) >= self._depth and self._drop_oldest_tick():
                     self.stats.dropped += 1
+                    dropped = True
+                else:
+                    dropped = False
                 self._queue.append((name, message))
                 self._cond.notify()
+            if dropped and self._limiter.allow("dropped")[0]:
+                _log.warning(
+                    "falling behind: oldest ticks dropped", total=self.stats.dropped
+                )
 
         return enqueue
+
+    def _drop_oldest_tick(self) -> bool:
+        """Drop the oldest per-tick message (never an event, decision or map)."""
+        for i, (name, _) in enumerate(self._queue):
+            if name in TICK_STREAMS:
+                del self._queue[i]
+                return True
+        return False
 
     def republish_static(self) -> None:
         """Log the map, route and signal scenes again (a viewer joined).
@@ -456,7 +470,6 @@ class Bridge:
             if ended != self._last_ended:  # the world may report an end twice
                 self._last_ended = ended
                 self.stats.routes_ended += 1
-                self.route_ended.set()
 
     # -- lifecycle ----------------------------------------------------------------
     def close(self, timeout_s: float = 10.0) -> BridgeStats:
