@@ -12,15 +12,25 @@ booleans, so that a simulator or a log replay can score a run without CARLA. Eac
 Leaderboard criterion is one small monitor class with an ``update`` method;
 :class:`RouteScorer` owns one of each and produces the per-route record, and
 :func:`global_record` / :func:`checkpoint` aggregate records into the Leaderboard
-JSON shapes. Everything returned is JSON-serialisable (plain ``float``/``int``/``str``,
-``None`` instead of NaN).
+JSON shapes. Everything returned is JSON-serialisable (plain ``float``/``int``/``str``;
+an undefined standard deviation is the string ``"NaN"``, as the Leaderboard writes it).
 
-Source references in comments use these abbreviations:
+Source references in comments use these abbreviations (all on ``leaderboard-1.0``):
 
 * ``atomic_criteria`` = scenario_runner ``srunner/scenariomanager/scenarioatomics/
-  atomic_criteria.py``
+  atomic_criteria.py`` (``ActorSpeedAboveThresholdTest`` lives in leaderboard's
+  ``leaderboard/scenarios/scenarioatomics/atomic_criteria.py``)
+* ``timer`` = scenario_runner ``srunner/scenariomanager/timer.py`` (``TimeOut``)
 * ``route_scenario`` = leaderboard ``leaderboard/scenarios/route_scenario.py``
 * ``statistics_manager`` = leaderboard ``leaderboard/utils/statistics_manager.py``
+* ``checkpoint_tools`` = leaderboard ``leaderboard/utils/checkpoint_tools.py``
+* ``leaderboard_evaluator`` = leaderboard ``leaderboard/leaderboard_evaluator.py``
+
+Known differences left in place: the Leaderboard's ``meta.route_length`` sums the
+straight distances between the route file's sparse waypoints, here it is the dense
+route length; and its stop-sign "affected" test checks an axis-aligned box of the
+trigger volume's extent centred on the sign actor's location, here the caller reports
+whether the ego is inside the trigger area itself.
 """
 
 from __future__ import annotations
@@ -159,7 +169,9 @@ OtherKind = Literal["pedestrian", "vehicle", "static"]
 Contact = tuple[int | None, OtherKind, str]
 """One contact reported by the caller: ``(other_id, other_kind, other_label)``.
 
-``other_id`` is ``None`` for static or map geometry."""
+``other_id`` is ``None`` for map geometry only (buildings, walls: id 0 in CARLA);
+props and other static actors carry their actor id. ``other_label`` is a CARLA-like
+type id (``vehicle.car``, ``walker.pedestrian``, ``static.prop`` ...)."""
 
 _COLLISION_KIND: dict[str, InfractionKind] = {
     "pedestrian": InfractionKind.COLLISIONS_PEDESTRIAN,
@@ -418,8 +430,8 @@ class BlockedMonitor:
 
     LB1.0 atomic_criteria.ActorSpeedAboveThresholdTest with 0.1 m/s and 180 s: the
     time of the last tick at or above the speed threshold is kept (the first tick sets
-    it whatever the speed); a tick below the threshold more than 180 s after it means
-    the agent is blocked.
+    it whatever the speed; a stored time of exactly 0.0 counts as unset, as there);
+    a tick below the threshold more than 180 s after it means the agent is blocked.
     """
 
     def __init__(
@@ -440,7 +452,8 @@ class BlockedMonitor:
         """Feed one tick; return whether the agent is blocked."""
         if self.blocked:
             return True
-        if speed_mps < self.speed_threshold_mps and self.last_valid_time_s is not None:
+        # LB1.0 tests the stored time for truth, so a time of 0.0 counts as unset
+        if speed_mps < self.speed_threshold_mps and self.last_valid_time_s:
             if sim_time_s - self.last_valid_time_s > self.max_time_s:
                 self.blocked = True
         else:
@@ -451,12 +464,15 @@ class BlockedMonitor:
 class CollisionFilter:
     """Turns raw contacts into accepted collision events (LB1.0 CollisionTest).
 
-    A contact is ignored when it is with the same actor as the remembered last id, or
-    when the ego is within 3 m of a registered collision location. An accepted contact
-    registers the ego location and the time; a non-static contact also becomes the last
-    id. Each tick, before the contacts are judged, locations farther than 5 m from the
-    ego are forgotten and the last id is dropped when more than 5 s have passed since
-    the last accepted collision (of any kind, as in the Leaderboard).
+    The caller reports every contact on every tick it lasts, as CARLA's collision
+    sensor does. A contact is ignored when it is with the same actor as the remembered
+    last id, or when the ego is within 3 m of a registered collision location. An
+    accepted contact registers the ego location and the time and, unless it is map
+    geometry (id ``None`` here, id 0 in CARLA), becomes the last id: props and parked
+    cars are actors with ids, so only buildings and walls are deduplicated by place
+    alone. Each tick, before the contacts are judged, locations farther than 5 m from
+    the ego are forgotten and the last id is dropped when more than 5 s have passed
+    since the last accepted collision (of any kind, as in the Leaderboard).
     """
 
     def __init__(self) -> None:
@@ -623,14 +639,24 @@ def tail_crosses_stop_line(
 
 
 class StopSignMonitor:
-    """Detects stop signs passed without stopping (LB1.0 RunningStopTest).
+    """Detects stop signs run without stopping (LB1.0 atomic_criteria.RunningStopTest).
 
-    The caller reports the stop currently affecting the ego, whether the ego is inside
-    its trigger area, and the speed. While a stop is targeted, a tick below 0.1 m/s
-    marks it as stopped at and a tick inside the trigger area marks the ego as affected.
-    When the target changes or disappears, the old stop is an infraction if the ego was
-    affected but never stopped; the state then restarts for the new target, whose
-    first tick already counts. A stop still targeted at route end is not judged.
+    The caller reports, each tick, the stop sign that affects the ego (the one
+    ``RunningStopTest._scan_for_stop_sign`` would find: within 50 m, driving along the
+    lane, the ego location or one of 20 look-ahead points inside its trigger box),
+    whether the ego location is inside that trigger box, and the speed. The tick order
+    is the Leaderboard's:
+
+    * with no target, the tick only picks up the affecting stop as the target; it
+      checks neither speed nor trigger box;
+    * with a target, the tick first notes a speed below 0.1 m/s as "stopped" and the
+      ego inside the trigger box as "affected", and then, if the target no longer
+      affects the ego (another stop or none is reported), judges it: affected and never
+      stopped is an infraction. The state is cleared, and the next tick scans again.
+
+    So the tick on which the ego leaves the stop's influence still counts its speed,
+    and the tick on which a stop becomes the target does not. A stop still targeted at
+    route end is not judged.
     """
 
     def __init__(self, speed_threshold_mps: float = STOP_SPEED_MPS) -> None:
@@ -647,18 +673,19 @@ class StopSignMonitor:
         self, targeted_stop_id: str | None, in_trigger_box: bool, speed_mps: float
     ) -> str | None:
         """Feed one tick; return the id of a stop that was just run, else ``None``."""
-        run_id: str | None = None
-        if targeted_stop_id != self.target_id:
-            if self.target_id is not None and self.affected and not self.stop_completed:
-                run_id = self.target_id
+        if self.target_id is None:
             self.target_id = targeted_stop_id
-            self.stop_completed = False
-            self.affected = False
-        if self.target_id is not None:
-            if speed_mps < self.speed_threshold_mps:
-                self.stop_completed = True
-            if in_trigger_box:
-                self.affected = True
+            return None
+        if not self.stop_completed and speed_mps < self.speed_threshold_mps:
+            self.stop_completed = True
+        if not self.affected and in_trigger_box:
+            self.affected = True
+        if targeted_stop_id == self.target_id:
+            return None
+        run_id = self.target_id if self.affected and not self.stop_completed else None
+        self.target_id = None
+        self.stop_completed = False
+        self.affected = False
         return run_id
 
 
@@ -707,6 +734,11 @@ class TickSample:
     in_stop_trigger: bool = False
 
 
+def _at(x_m: float, y_m: float) -> str:
+    """Where an event happened, as the Leaderboard 1.0 event messages put it."""
+    return f"at (x={round(x_m, 3)}, y={round(y_m, 3)}, z=0.0)"
+
+
 def _failure_status(failure: str | None) -> str:
     """Status for a route stopped from outside, e.g. ``"Failed - Simulation crashed"``.
 
@@ -726,7 +758,7 @@ class RouteScorer:
     then call :meth:`finish`. The route ends on completion, deviation, blocking or
     timeout, or when :meth:`finish` is called first. If several failures trigger on the
     same tick all are recorded and the status follows the Leaderboard's overwrite
-    order (timeout over blocked over deviation); completion beats all of them.
+    order (blocked over deviation over timeout); completion beats all of them.
     """
 
     def __init__(self, route_id: str, index: int, route: DenseRoute) -> None:
@@ -810,18 +842,19 @@ class RouteScorer:
             self._start_time_s = t
         self._last_time_s = t
         self._last_xy = (x, y)
-        where = f"at (x={x:.2f} m, y={y:.2f} m, t={t:.2f} s)"
+        where = _at(x, y)
 
         for other_id, other_kind, label in self._collisions.update(
             t, x, y, sample.collisions
         ):
-            who = "static object" if other_id is None else f"actor id {other_id}"
+            # LB1.0 CollisionTest message; map geometry is id 0 there
             self._record(
                 _COLLISION_KIND[other_kind],
                 t,
                 x,
                 y,
-                f"Hit {other_kind} '{label}' ({who}) {where}",
+                f"Agent collided against object with type={label} and "
+                f"id={0 if other_id is None else other_id} {where}",
             )
         if self._red_light.update(sample.red_light_crossed):
             self._record(
@@ -829,7 +862,7 @@ class RouteScorer:
                 t,
                 x,
                 y,
-                f"Crossed red light '{sample.red_light_crossed}' {where}",
+                f"Agent ran a red light {sample.red_light_crossed} {where}",
             )
         run_stop = self._stop.update(
             sample.targeted_stop_id, bool(sample.in_stop_trigger), sample.speed_mps
@@ -840,7 +873,7 @@ class RouteScorer:
                 t,
                 x,
                 y,
-                f"Passed stop sign '{run_stop}' without stopping {where}",
+                f"Agent ran a stop with id={run_stop} {where}",
             )
         self._outside.update(
             x, y, bool(sample.outside_driving_lanes or sample.wrong_lane)
@@ -850,34 +883,31 @@ class RouteScorer:
             self.status = STATUS_COMPLETED
             return self.status
 
+        # LB1.0 statistics_manager.compute_route_statistics sets the failure of the
+        # timeout first, then walks the criteria in route_scenario order (InRouteTest
+        # before AgentBlockedTest): when failures coincide the last one set stands.
+        deviated = self._deviation.update(x, y)
+        blocked = self._blocked.update(t, sample.speed_mps)
+        # LB1.0 TimeOut (SimulationTimeCondition "greaterThan"): elapsed > budget
+        timed_out = t - self._start_time_s > self.timeout_s
         failure: str | None = None
-        if self._deviation.update(x, y):
+        if timed_out:
+            self._record(InfractionKind.ROUTE_TIMEOUT, t, x, y, "Route timeout.")
+            failure = STATUS_TIMED_OUT
+        if deviated:
             self._record(
                 InfractionKind.ROUTE_DEV,
                 t,
                 x,
                 y,
-                f"Left the route ({self._deviation.distance_m:.2f} m from it) {where}",
+                f"Agent deviated from the route {where}",
             )
             failure = STATUS_DEVIATED
-        if self._blocked.update(t, sample.speed_mps):
+        if blocked:
             self._record(
-                InfractionKind.VEHICLE_BLOCKED,
-                t,
-                x,
-                y,
-                f"Stood still for more than {BLOCKED_TIME_S:.0f} s {where}",
+                InfractionKind.VEHICLE_BLOCKED, t, x, y, f"Agent got blocked {where}"
             )
             failure = STATUS_BLOCKED
-        if t - self._start_time_s >= self.timeout_s:
-            self._record(
-                InfractionKind.ROUTE_TIMEOUT,
-                t,
-                x,
-                y,
-                f"Ran out of the {self.timeout_s:.0f} s route time budget {where}",
-            )
-            failure = STATUS_TIMED_OUT
         self.status = failure
         return failure
 
@@ -909,14 +939,16 @@ class RouteScorer:
             pct = self._outside.percentage
             t = self._last_time_s if self._last_time_s is not None else 0.0
             x, y = self._last_xy
+            # LB1.0 OutsideRouteLanesTest.terminate message
             self.infractions.append(
                 Infraction(
                     InfractionKind.OUTSIDE_ROUTE_LANES,
                     t,
                     x,
                     y,
-                    f"Drove outside its route lanes for {self._outside.wrong_m:.3f} m "
-                    f"({pct:.2f}% of the driven route)",
+                    "Agent went outside its route lanes for about "
+                    f"{round(self._outside.wrong_m, 3)} meters "
+                    f"({round(pct, 2)}% of the completed route)",
                 )
             )
             self.penalty *= self._outside.factor
@@ -931,6 +963,16 @@ class RouteScorer:
             "driven_km": driven_km,
             "infraction_count": count,
             "infractions_per_km": count / driven_km if driven_km > 0.0 else None,
+            "outside_route_lanes_pct": float(self._outside.percentage),
+            "events": [
+                {
+                    "kind": str(inf.kind),
+                    "sim_time_s": round(inf.sim_time_s, 2),
+                    "x_m": round(inf.x_m, 2),
+                    "y_m": round(inf.y_m, 2),
+                }
+                for inf in self.infractions
+            ],
         }
         if extra:
             lead.update(extra)
@@ -961,17 +1003,67 @@ class RouteScorer:
 # --------------------------------------------------------------------------------------
 
 
-def sample_std(values: Sequence[float]) -> float:
-    """Sample standard deviation (divisor ``N - 1``); NaN for fewer than two values."""
-    n = len(values)
-    if n < 2:
-        return math.nan
-    mean = math.fsum(values) / n
-    return math.sqrt(math.fsum((v - mean) ** 2 for v in values) / (n - 1))
+class EntryStatus(enum.StrEnum):
+    """``entry_status`` of a results file, as the Leaderboard 1.0 evaluator writes it.
+
+    ``leaderboard_evaluator`` writes ``Started`` while routes run, ``Rejected`` for an
+    invalid sensor set and ``Crashed`` when the simulation failed (and stops there);
+    ``statistics_manager.save_global_record`` writes the three ``Finished`` values.
+    """
+
+    STARTED = "Started"
+    FINISHED = "Finished"
+    FINISHED_MISSING_DATA = "Finished with missing data"
+    FINISHED_AGENT_ERRORS = "Finished with agent errors"
+    REJECTED = "Rejected"
+    CRASHED = "Crashed"
 
 
-def _none_if_nan(value: float) -> float | None:
-    return None if math.isnan(value) else float(value)
+SENSOR_ICONS: frozenset[str] = frozenset(
+    {
+        "carla_camera",
+        "carla_lidar",
+        "carla_radar",
+        "carla_gnss",
+        "carla_imu",
+        "carla_opendrive_map",
+        "carla_speedometer",
+    }
+)
+"""Names the Leaderboard 1.0 tools accept in a results file's ``sensors`` list
+(``leaderboard_evaluator.sensors_to_icons``; ``generate_evalai_stdout`` fails on any
+other)."""
+
+STD_UNDEFINED: str = "NaN"
+"""What Leaderboard 1.0 writes as the standard deviation of a one-route evaluation."""
+
+CRASH_MARK: str = "Simulation crashed"
+"""Part of a route status that says the simulation, not the agent, failed."""
+
+_SCORE_KEYS = ("score_route", "score_penalty", "score_composed")
+
+
+def scores_std_dev(
+    records: Sequence[Mapping[str, Any]], total_routes: int
+) -> dict[str, float | str]:
+    """Standard deviation of the three scores, the Leaderboard 1.0 way.
+
+    LB1.0 statistics_manager.compute_global_statistics: the squared deviations from
+    the mean (taken over ``total_routes``) are summed over the records that exist and
+    divided by ``total_routes - 1``; a one-route evaluation gets the string ``"NaN"``.
+    With no record at all every value stays 0.
+    """
+    if not records:
+        return {key: 0.0 for key in _SCORE_KEYS}
+    if total_routes == 1:
+        return {key: STD_UNDEFINED for key in _SCORE_KEYS}
+    out: dict[str, float | str] = {}
+    for key in _SCORE_KEYS:
+        values = [float(rec["scores"][key]) for rec in records]
+        mean = math.fsum(values) / total_routes
+        squares = math.fsum((v - mean) ** 2 for v in values)
+        out[key] = math.sqrt(squares / (total_routes - 1))
+    return out
 
 
 def global_record(
@@ -979,12 +1071,17 @@ def global_record(
 ) -> dict[str, Any]:
     """Aggregate route records into the Leaderboard 1.0 global record.
 
-    Scores are plain means over ``total_routes`` routes (default: the records given);
-    routes without a record count as zero in the means and standard deviations.
-    ``infractions`` holds the Leaderboard 1.0 per-km rates, which sum each route's own
-    rate over routes with RC > 0 (a known flaw: it grows with the number of routes);
-    ``lead["infractions_per_km"]`` holds the corrected rate, total count over total
-    driven km (``None`` when nothing was driven).
+    As LB1.0 statistics_manager.compute_global_statistics: scores are sums over the
+    records that exist divided by ``total_routes`` (default: the records given), so
+    a route without a record counts as zero in the means; standard deviations follow
+    :func:`scores_std_dev`; ``meta`` sums ``total_length``, ``duration_game`` and
+    ``duration_system`` and lists ``exceptions`` (route id, index, status of every
+    record that is not ``"Completed"``) when there are any; the status is
+    ``"Failed"`` when such a record exists. ``infractions`` holds the Leaderboard
+    per-km rates, which sum each route's own rate over routes with RC > 0 (a known
+    flaw: it grows with the number of routes); ``lead["infractions_per_km"]`` holds
+    the corrected rate, total count over total driven km (``None`` when nothing was
+    driven).
 
     Raises:
         ValueError: if ``total_routes`` is below 1 or below ``len(records)``.
@@ -994,15 +1091,10 @@ def global_record(
         raise ValueError(
             f"total_routes must be >= max(1, len(records)), got {total_routes!r}"
         )
-    missing = [0.0] * (n - len(records))
-    score_keys = ("score_route", "score_penalty", "score_composed")
-    per_key = {
-        key: [float(rec["scores"][key]) for rec in records] + missing
-        for key in score_keys
+    scores = {
+        key: math.fsum(float(rec["scores"][key]) for rec in records) / n
+        for key in _SCORE_KEYS
     }
-    scores = {key: math.fsum(vals) / n for key, vals in per_key.items()}
-    std = {key: _none_if_nan(sample_std(vals)) for key, vals in per_key.items()}
-
     lb_rates = {str(kind): 0.0 for kind in InfractionKind}
     counts = {str(kind): 0 for kind in InfractionKind}
     total_km = 0.0
@@ -1023,23 +1115,28 @@ def global_record(
     fixed_rates = {
         key: (num / total_km if total_km > 0.0 else None) for key, num in counts.items()
     }
-    all_completed = len(records) == n and all(
-        rec["status"] == STATUS_COMPLETED for rec in records
-    )
+    meta: dict[str, Any] = {
+        "total_length": math.fsum(float(r["meta"]["route_length"]) for r in records),
+        "duration_game": math.fsum(float(r["meta"]["duration_game"]) for r in records),
+        "duration_system": math.fsum(
+            float(r["meta"]["duration_system"]) for r in records
+        ),
+    }
+    exceptions = [
+        [rec["route_id"], rec["index"], rec["status"]]
+        for rec in records
+        if rec["status"] != STATUS_COMPLETED
+    ]
+    if exceptions:
+        meta["exceptions"] = exceptions
     return {
         "index": -1,
         "route_id": -1,
-        "status": STATUS_COMPLETED if all_completed else STATUS_FAILED,
+        "status": STATUS_FAILED if exceptions else STATUS_COMPLETED,
         "infractions": lb_rates,
         "scores": scores,
-        "scores_std_dev": std,
-        "meta": {
-            "exceptions": [
-                [rec["route_id"], rec["index"], rec["status"]]
-                for rec in records
-                if rec["status"] != STATUS_COMPLETED
-            ]
-        },
+        "scores_std_dev": scores_std_dev(records, n),
+        "meta": meta,
         "lead": {
             "infractions_per_km": fixed_rates,
             "infractions_per_km_total": (
@@ -1051,29 +1148,62 @@ def global_record(
     }
 
 
-def checkpoint(
+def entry_status(
     records: Sequence[Mapping[str, Any]], total_routes: int
+) -> tuple[EntryStatus, bool]:
+    """``(entry_status, eligible)`` of a finished evaluation.
+
+    LB1.0 statistics_manager.save_global_record: missing records make it "Finished
+    with missing data" and not eligible; otherwise a status naming the agent
+    ("Failed - Agent ...") makes it "Finished with agent errors", still eligible.
+    The Leaderboard evaluator stops at a simulation crash and leaves the entry
+    "Crashed", not eligible; this evaluation drives the other routes on, and says
+    "Crashed" all the same.
+    """
+    if any(CRASH_MARK in str(rec["status"]) for rec in records):
+        return EntryStatus.CRASHED, False
+    if len(records) != total_routes:
+        return EntryStatus.FINISHED_MISSING_DATA, False
+    if any("Agent" in str(rec["status"]) for rec in records):
+        return EntryStatus.FINISHED_AGENT_ERRORS, True
+    return EntryStatus.FINISHED, True
+
+
+def checkpoint(
+    records: Sequence[Mapping[str, Any]],
+    total_routes: int,
+    sensors: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Build the Leaderboard 1.0 results/checkpoint file content.
 
-    ``values`` are the three mean scores followed by the Leaderboard-flavour per-km
-    rates, each formatted with three decimals, in the order of ``labels``.
+    The keys are those of LB1.0 checkpoint_tools.create_default_json_msg, filled as
+    statistics_manager.save_global_record and save_sensors fill them: ``values`` are
+    the three mean scores followed by the Leaderboard-flavour per-km rates, each with
+    three decimals, in the order of ``labels``; ``progress`` is ``[records,
+    total_routes]``.
+
+    Raises:
+        ValueError: for a sensor name the Leaderboard tools do not know.
     """
+    unknown = sorted(set(sensors) - SENSOR_ICONS)
+    if unknown:
+        raise ValueError(f"unknown Leaderboard sensor names {unknown}")
     glob = global_record(records, total_routes)
-    done = len(records) >= total_routes
+    status, eligible = entry_status(records, total_routes)
     values = [
         f"{glob['scores']['score_composed']:.3f}",
         f"{glob['scores']['score_route']:.3f}",
         f"{glob['scores']['score_penalty']:.3f}",
     ] + [f"{glob['infractions'][str(kind)]:.3f}" for kind in CHECKPOINT_VALUE_KEYS]
     return {
+        "sensors": list(sensors),
         "_checkpoint": {
             "global_record": glob,
             "progress": [len(records), int(total_routes)],
             "records": [dict(rec) for rec in records],
         },
-        "entry_status": "Finished" if done else "Started",
-        "eligible": done,
+        "entry_status": str(status),
+        "eligible": eligible,
         "values": values,
         "labels": list(CHECKPOINT_LABELS),
     }

@@ -1,11 +1,13 @@
 """pymunk as the collision, trigger and query index of the world.
 
-Vehicles and pedestrians are kinematic bodies whose poses are set from
-the numpy kinematics every tick; buildings and props are static shapes.
-``space.step`` then reports which footprints began to touch (pymunk 7
-fires ``begin`` for kinematic-kinematic and kinematic-static contacts,
-``research/sim.md`` §3). Contacts of the ego are infractions; contacts
-between NPCs are counted to show traffic stays collision-free. Sensor
+Vehicles, pedestrians and props are kinematic bodies whose poses are set
+from the numpy kinematics every tick; buildings are static shapes.
+``space.step`` then reports which footprints touch (pymunk 7 fires
+``begin`` once and ``pre_solve`` on every step of a kinematic-kinematic or
+kinematic-static contact, ``research/sim.md`` §3). The ego's contacts are
+reported on every step they last, as CARLA's collision sensor reports them,
+and the scorer deduplicates them (LB1.0 CollisionTest). Contacts between
+NPCs are counted once each to show traffic stays collision-free. Sensor
 shapes mark trigger areas (stop-sign boxes), and point queries tell
 scenarios where there is room to place an actor.
 """
@@ -32,17 +34,27 @@ _TYPE_OF_KIND = {
     int(ActorKind.PEDESTRIAN): PEDESTRIAN,
     int(ActorKind.STATIC): STATIC,
 }
+_LABEL_OF_KIND = {
+    int(ActorKind.VEHICLE): "vehicle.car",
+    int(ActorKind.BICYCLE): "vehicle.bicycle",
+    int(ActorKind.PEDESTRIAN): "walker.pedestrian",
+    int(ActorKind.STATIC): "static.prop",
+}
+"""CARLA-like type ids, which the Leaderboard's collision messages quote."""
+MAP_LABEL = "static.building"
+"""Type id of map geometry, the only thing hit without an actor id."""
 
 
 @dataclass(frozen=True)
 class Contact:
-    """The ego began touching something."""
+    """The ego touches something on this step."""
 
     other_id: int | None
-    """Actor id, or None for map geometry (buildings)."""
+    """Actor id (vehicles, walkers, props), or None for map geometry (buildings)."""
     other_kind: str
     """``vehicle``, ``pedestrian`` or ``static`` (Leaderboard categories)."""
     label: str
+    """CARLA-like type id: ``vehicle.car``, ``static.prop``, ``static.building`` ..."""
 
 
 class Physics:
@@ -61,9 +73,9 @@ class Physics:
             shape = pymunk.Poly(self.space.static_body, [tuple(p) for p in poly])
             shape.collision_type = STATIC
             shape.actor_id = None
-            shape.label = "static.building"
+            shape.label = MAP_LABEL
             self.space.add(shape)
-        self.space.on_collision(EGO, None, begin=self._ego_begin)
+        self.space.on_collision(EGO, None, pre_solve=self._ego_touch)
         self.space.on_collision(VEHICLE, VEHICLE, begin=self._npc_begin)
 
     def add_trigger(self, tag: str, polygon: np.ndarray) -> None:
@@ -89,7 +101,7 @@ class Physics:
         """Whether no footprint (vehicle, walker, prop, building) is within reach."""
         return self.space.point_query_nearest((x, y), clearance_m, SOLID) is None
 
-    def _ego_begin(
+    def _ego_touch(
         self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object
     ) -> None:
         a, b = arbiter.shapes
@@ -99,9 +111,7 @@ class Physics:
         kind = {VEHICLE: "vehicle", PEDESTRIAN: "pedestrian"}.get(
             other.collision_type, "static"
         )
-        # like the Leaderboard, static hits carry no id (deduplicated by place only)
-        other_id = None if kind == "static" else other.actor_id
-        self.contacts.append(Contact(other_id, kind, other.label))
+        self.contacts.append(Contact(other.actor_id, kind, other.label))
 
     def _npc_begin(
         self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object
@@ -149,12 +159,9 @@ class Physics:
                     EGO if aid == ego_id else _TYPE_OF_KIND.get(kind, STATIC)
                 )
                 shape.actor_id = aid
-                shape.label = {
-                    VEHICLE: "vehicle",
-                    PEDESTRIAN: "walker",
-                    STATIC: "static.prop",
-                    EGO: "ego",
-                }[shape.collision_type]
+                shape.label = (
+                    "ego" if aid == ego_id else _LABEL_OF_KIND.get(kind, "static.prop")
+                )
                 self.space.add(body, shape)
                 entry = (body, shape)
                 self._bodies[aid] = entry
@@ -188,7 +195,7 @@ class Physics:
         )
 
     def step(self, dt: float) -> list[Contact]:
-        """Run collision detection; returns the ego's new contacts."""
+        """Run collision detection; returns everything the ego touches now."""
         self.contacts = []
         self.space.step(dt)
         return self.contacts

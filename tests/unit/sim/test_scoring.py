@@ -18,9 +18,11 @@ from services.sim.scoring import (
     STATUS_COMPLETED,
     STATUS_DEVIATED,
     STATUS_TIMED_OUT,
+    STD_UNDEFINED,
     BlockedMonitor,
     CollisionFilter,
     DenseRoute,
+    EntryStatus,
     Infraction,
     InfractionKind,
     OutsideLanesMonitor,
@@ -31,9 +33,10 @@ from services.sim.scoring import (
     StopSignMonitor,
     TickSample,
     checkpoint,
+    entry_status,
     global_record,
     route_timeout_s,
-    sample_std,
+    scores_std_dev,
     tail_crosses_stop_line,
 )
 
@@ -168,21 +171,74 @@ def test_route_timeout_formula(length_m: float, expected_s: float) -> None:
     assert route_timeout_s(length_m) == expected_s
 
 
-def test_scorer_times_out() -> None:
+def test_scorer_times_out_only_once_elapsed_exceeds_the_budget() -> None:
+    # LB1.0 TimeOut compares elapsed > budget: reaching 85 s exactly is still fine.
     scorer = RouteScorer("r0", 0, straight(100.0))
     assert scorer.timeout_s == 85.0
-    for t in range(85):  # 1 Hz, 0.5 m/s: slow but never blocked
+    for t in range(86):  # 1 Hz, 0.5 m/s: slow but never blocked
         assert scorer.update(sample(float(t), 0.5 * t, speed=0.5)) is None
-    assert scorer.update(sample(85.0, 42.5, speed=0.5)) == STATUS_TIMED_OUT
+    assert scorer.update(sample(85.5, 42.75, speed=0.5)) == STATUS_TIMED_OUT
     assert scorer.ended
     rec = scorer.finish(duration_system_s=3.0)
     assert rec["status"] == "Failed - Agent timed out"
-    assert len(rec["infractions"]["route_timeout"]) == 1
+    assert rec["infractions"]["route_timeout"] == ["Route timeout."]
     assert rec["scores"]["score_route"] == pytest.approx(42.0)
     assert rec["scores"]["score_penalty"] == 1.0
     assert rec["scores"]["score_composed"] == pytest.approx(42.0)
-    assert rec["meta"]["duration_game"] == 85.0
+    assert rec["meta"]["duration_game"] == 85.5
     assert rec["lead"]["infraction_count"] == 0
+
+
+def test_timeout_budget_counts_from_the_first_tick() -> None:
+    scorer = RouteScorer("r0", 0, straight(100.0))
+    assert scorer.update(sample(10.0, 0.0, speed=0.5)) is None
+    assert scorer.update(sample(95.0, 1.0, speed=0.5)) is None  # 85 s after start
+    assert scorer.update(sample(95.25, 1.0, speed=0.5)) == STATUS_TIMED_OUT
+
+
+def coinciding(*, blocked: bool, deviated: bool, timed_out: bool) -> RouteScorer:
+    """A 1 km route (805 s budget) at 1 Hz whose failures all fall on t = 806 s.
+
+    The ego drives 1 m/s along the route until t = 625 s, then stands (blocked once
+    more than 180 s pass); at t = 806 s it may jump 40 m off the route (deviation)."""
+    scorer = RouteScorer("r", 0, straight(1000.0))
+    assert scorer.timeout_s == 805.0
+    start = 0.0 if timed_out else 200.0
+    for t in range(int(start), 806):
+        moving = t <= 625 or not blocked
+        x = float((min(t, 625) if blocked else t) - start)
+        assert scorer.update(sample(float(t), x, speed=1.0 if moving else 0.0)) is None
+    x = float((625 if blocked else 806) - start)
+    status = scorer.update(
+        sample(806.0, x, y=40.0 if deviated else 0.0, speed=0.0 if blocked else 1.0)
+    )
+    assert status is not None
+    return scorer
+
+
+@pytest.mark.parametrize(
+    ("blocked", "deviated", "timed_out", "status"),
+    [
+        (True, True, True, STATUS_BLOCKED),
+        (True, False, True, STATUS_BLOCKED),
+        (False, True, True, STATUS_DEVIATED),
+        (True, True, False, STATUS_BLOCKED),
+        (False, False, True, STATUS_TIMED_OUT),
+        (False, True, False, STATUS_DEVIATED),
+    ],
+)
+def test_coinciding_failures_follow_the_leaderboard_overwrite_order(
+    blocked: bool, deviated: bool, timed_out: bool, status: str
+) -> None:
+    # LB1.0 compute_route_statistics: timeout set first, then InRouteTest, then
+    # AgentBlockedTest; the last one set is the status, and every one is recorded.
+    scorer = coinciding(blocked=blocked, deviated=deviated, timed_out=timed_out)
+    rec = scorer.finish(duration_system_s=1.0)
+    assert rec["status"] == status
+    infractions = rec["infractions"]
+    assert len(infractions["vehicle_blocked"]) == int(blocked)
+    assert len(infractions["route_dev"]) == int(deviated)
+    assert len(infractions["route_timeout"]) == int(timed_out)
 
 
 # --------------------------------------------------------------------------------------
@@ -319,42 +375,52 @@ def test_scorer_deviation_keeps_rc() -> None:
 # --------------------------------------------------------------------------------------
 
 
-def run_blocked(speeds: dict[int, float], ticks: int) -> int | None:
-    """20 Hz ticks, stopped unless ``speeds`` says otherwise; first blocked tick."""
+def run_blocked(speeds: dict[int, float], ticks: int, t0_s: float = 0.5) -> int | None:
+    """2 Hz ticks from ``t0_s``, stopped unless ``speeds`` says otherwise; the
+    first blocked tick."""
     monitor = BlockedMonitor()
     for i in range(ticks):
-        if monitor.update(i / 20.0, speeds.get(i, 0.0)):
+        if monitor.update(t0_s + i / 2.0, speeds.get(i, 0.0)):
             return i
     return None
 
 
-def test_blocked_after_180_s_not_179() -> None:
-    assert run_blocked({}, 179 * 20 + 1) is None  # stopped for 179 s
-    assert run_blocked({}, 180 * 20 + 1) is None  # exactly 180 s is still fine
-    assert run_blocked({}, 180 * 20 + 2) == 3601  # 180.05 s -> blocked
+def test_blocked_after_more_than_180_s() -> None:
+    assert run_blocked({}, 359) is None  # stood 179 s
+    assert run_blocked({}, 361) is None  # stood exactly 180 s: still fine
+    assert run_blocked({}, 362) == 361  # 180.5 s -> blocked
 
 
 def test_blocked_timer_set_on_first_tick_even_when_moving() -> None:
-    assert run_blocked({0: 5.0}, 4000) == 3601
+    assert run_blocked({0: 5.0}, 400) == 361
 
 
 def test_blocked_timer_reset_by_motion() -> None:
-    # Stopped 0..100 s, one tick of motion at 100 s, stopped again.
-    assert run_blocked({2000: 0.1}, 2000 + 3601) is None  # 280.0 s
-    assert run_blocked({2000: 0.1}, 2000 + 3602) == 2000 + 3601  # 280.05 s
+    # Stopped 0..100 s, one tick of motion at 100.5 s, stopped again.
+    assert run_blocked({200: 0.1}, 200 + 361) is None  # 280.5 s
+    assert run_blocked({200: 0.1}, 200 + 362) == 200 + 361  # 281.0 s
     # 0.099 m/s is below the threshold and does not reset the timer.
-    assert run_blocked({2000: 0.099}, 4000) == 3601
+    assert run_blocked({200: 0.099}, 400) == 361
+
+
+def test_blocked_timer_stored_at_zero_counts_as_unset() -> None:
+    # LB1.0 tests the stored time for truth: a first tick at t = 0 s does not start
+    # the clock, the next one does, so the ego is blocked one tick later.
+    assert run_blocked({}, 362, t0_s=0.0) is None
+    assert run_blocked({}, 363, t0_s=0.0) == 362
 
 
 def test_scorer_blocked() -> None:
     scorer = RouteScorer("r2", 0, straight(1000.0))  # timeout 805 s
     status = None
     for i in range(3602):
-        status = scorer.update(sample(i / 20.0, 0.0, speed=0.0))
+        status = scorer.update(sample((i + 1) / 20.0, 0.0, speed=0.0))
     assert status == STATUS_BLOCKED
     rec = scorer.finish(duration_system_s=10.0)
     assert rec["status"] == "Failed - Agent got blocked"
-    assert len(rec["infractions"]["vehicle_blocked"]) == 1
+    assert rec["infractions"]["vehicle_blocked"] == [
+        "Agent got blocked at (x=0.0, y=0.0, z=0.0)"
+    ]
     assert rec["scores"]["score_route"] == 0.0
     assert rec["lead"]["infractions_per_km"] is None
     assert rec["meta"]["duration_game"] == pytest.approx(180.05)
@@ -407,6 +473,55 @@ def test_collision_static_hit_does_not_replace_last_id_but_restarts_its_clock() 
     # As in LB1.0 the id is remembered for 5 s after the latest accepted collision.
     assert f.update(5.5, 20.0, 0.0, car) == []
     assert f.update(6.05, 30.0, 0.0, car) == car
+
+
+def slide_along(contact: tuple, speed_mps: float, seconds: float = 10.0) -> list:
+    """Accepted events while the ego keeps touching one thing at 20 Hz: the contact
+    is reported on every step, as CARLA's collision sensor does."""
+    f = CollisionFilter()
+    got = []
+    for i in range(round(seconds * 20) + 1):
+        t = i * 0.05
+        got += [(t, ev) for ev in f.update(t, speed_mps * t, 0.0, [contact])]
+    return got
+
+
+def test_collision_a_standing_contact_reported_every_step_counts_once() -> None:
+    # Same id for 5 s, then the 3 m rule around the registered spot.
+    assert len(slide_along((7, "vehicle", "vehicle.car"), 0.0)) == 1
+    assert len(slide_along((None, "static", "static.building"), 0.0)) == 1
+
+
+def test_collision_sliding_along_an_actor_counts_again_after_its_id_expires() -> None:
+    got = slide_along((7, "vehicle", "vehicle.car"), 1.0)
+    assert [round(t, 2) for t, _ in got] == [0.0, 5.05]
+
+
+def test_collision_props_keep_the_last_id_rule_only_map_geometry_skips_it() -> None:
+    # A prop has an actor id: like a car it counts once per 5 s of contact.
+    prop = slide_along((42, "static", "static.prop"), 1.0)
+    assert [round(t, 2) for t, _ in prop] == [0.0, 5.05]
+    # Map geometry (no id) is deduplicated by place only: one event per 3 m.
+    wall = slide_along((None, "static", "static.building"), 1.0)
+    gaps_m = np.diff([t for t, _ in wall])  # 1 m/s: seconds are metres
+    assert len(wall) == 4 and np.all((gaps_m > 3.0) & (gaps_m < 3.06))
+
+
+def test_collision_message_names_type_and_id_like_the_leaderboard() -> None:
+    scorer = RouteScorer("r", 0, straight(100.0))
+    scorer.update(sample(0.05, 1.0, collisions=[(12, "vehicle", "vehicle.car")]))
+    scorer.update(sample(0.1, 9.0, collisions=[(None, "static", "static.building")]))
+    rec = scorer.finish(duration_system_s=1.0)
+    assert rec["infractions"]["collisions_vehicle"] == [
+        "Agent collided against object with type=vehicle.car and id=12 "
+        "at (x=1.0, y=0.0, z=0.0)"
+    ]
+    assert rec["infractions"]["collisions_layout"] == [
+        "Agent collided against object with type=static.building and id=0 "
+        "at (x=9.0, y=0.0, z=0.0)"
+    ]
+    kinds = [(e["kind"], e["x_m"]) for e in rec["lead"]["events"]]
+    assert kinds == [("collisions_vehicle", 1.0), ("collisions_layout", 9.0)]
 
 
 def test_collision_several_contacts_in_one_tick() -> None:
@@ -633,10 +748,9 @@ S = "S1"
         # (targeted_stop_id, in_trigger_box, speed) per tick
         ([(S, False, 8.0), (S, True, 8.0), (S, True, 5.0), (None, False, 8.0)], [3]),
         ([(S, False, 8.0), (S, True, 0.05), (S, True, 3.0), (None, False, 8.0)], []),
-        ([(S, False, 0.0), (S, True, 5.0), (None, False, 8.0)], []),  # stopped early
+        ([(S, False, 8.0), (S, False, 0.0), (S, True, 5.0), (None, False, 8.0)], []),
         ([(S, False, 8.0), (S, False, 8.0), (None, False, 8.0)], []),  # never inside
-        ([(S, True, 8.0), ("S2", False, 8.0), (None, False, 8.0)], [1]),  # switch
-        ([(S, True, 8.0), ("S2", True, 8.0), (None, False, 8.0)], [1, 2]),
+        ([(S, False, 8.0), (S, True, 8.0), ("S2", False, 8.0)], [2]),  # switch
         ([(S, True, 8.0), (S, True, 8.0)], []),  # still targeted: not judged yet
         ([(None, False, 8.0)] * 3, []),
     ],
@@ -647,6 +761,58 @@ def test_stop_sign(
     monitor = StopSignMonitor()
     got = [i for i, tick in enumerate(ticks) if monitor.update(*tick) is not None]
     assert got == runs
+
+
+def test_stop_sign_tick_that_picks_the_target_checks_neither_speed_nor_box() -> None:
+    # LB1.0 RunningStopTest.update: with no target the tick only scans.
+    monitor = StopSignMonitor()
+    assert monitor.update(S, True, 0.0) is None  # standing inside, but only scanned
+    assert not monitor.stop_completed and not monitor.affected
+    assert monitor.update(S, True, 6.0) is None  # now inside: affected, not stopped
+    assert monitor.update(None, False, 6.0) == S
+
+
+def test_stop_sign_leaving_tick_checks_speed_before_judging() -> None:
+    # The tick on which the stop stops affecting the ego still notes its speed.
+    monitor = StopSignMonitor()
+    for tick in [(S, False, 8.0), (S, True, 4.0), (S, True, 1.0)]:
+        assert monitor.update(*tick) is None
+    assert monitor.update(None, False, 0.05) is None  # stopped just as it left
+    monitor = StopSignMonitor()
+    for tick in [(S, False, 8.0), (S, True, 4.0), (S, True, 1.0)]:
+        assert monitor.update(*tick) is None
+    assert monitor.update(None, False, 0.2) == S
+
+
+def test_stop_sign_switch_is_judged_and_the_next_stop_scanned_a_tick_later() -> None:
+    monitor = StopSignMonitor()
+    assert monitor.update(S, False, 8.0) is None
+    assert monitor.update(S, True, 8.0) is None
+    # S2 now affects the ego: S is judged (run) and the state is cleared ...
+    assert monitor.update("S2", True, 8.0) == S
+    assert monitor.target_id is None
+    # ... and S2 is only picked up on the next tick, which judges nothing.
+    assert monitor.update("S2", True, 8.0) is None
+    assert monitor.target_id == "S2" and not monitor.affected
+    assert monitor.update("S2", True, 8.0) is None
+    assert monitor.affected
+    assert monitor.update(None, False, 8.0) == "S2"
+
+
+def test_stop_sign_through_scorer_names_the_stop() -> None:
+    scorer = RouteScorer("r", 0, straight(100.0))
+    ticks = [(S, False), (S, True), (S, True), (None, False)]
+    for i, (stop, inside) in enumerate(ticks):
+        scorer.update(
+            sample(
+                0.05 * (i + 1), 0.5 * i, targeted_stop_id=stop, in_stop_trigger=inside
+            )
+        )
+    rec = scorer.finish(duration_system_s=1.0)
+    assert rec["infractions"]["stop_infraction"] == [
+        "Agent ran a stop with id=S1 at (x=1.5, y=0.0, z=0.0)"
+    ]
+    assert rec["scores"]["score_penalty"] == pytest.approx(0.8)
 
 
 # --------------------------------------------------------------------------------------
@@ -746,26 +912,85 @@ def test_global_means_differ_from_rc_times_ip() -> None:
     assert glob["lead"]["routes"] == 2
 
 
-def test_global_single_route_std_is_none_and_missing_routes_count_zero() -> None:
+def test_global_single_route_std_is_the_string_nan() -> None:
     glob = global_record([record("r0", 80.0, 0.5)])
     assert glob["status"] == "Completed"
     assert glob["scores_std_dev"] == {
-        "score_route": None,
-        "score_penalty": None,
-        "score_composed": None,
+        "score_route": STD_UNDEFINED,
+        "score_penalty": STD_UNDEFINED,
+        "score_composed": STD_UNDEFINED,
     }
+    assert STD_UNDEFINED == "NaN"
+    json.dumps(glob, allow_nan=False)
+
+
+def test_global_std_runs_over_the_records_that_exist() -> None:
+    # LB1.0: the mean divides by every route of the evaluation, the squared
+    # deviations are summed over existing records only, over (total - 1).
     glob = global_record([record("r0", 80.0, 0.5)], total_routes=2)
     assert glob["scores"]["score_composed"] == pytest.approx(20.0)
     assert glob["scores"]["score_route"] == pytest.approx(40.0)
-    assert glob["scores_std_dev"]["score_route"] == pytest.approx(math.sqrt(3200.0))
-    assert glob["status"] == "Failed"
+    assert glob["scores_std_dev"]["score_route"] == pytest.approx(40.0)  # not 56.6
+    assert glob["scores_std_dev"]["score_composed"] == pytest.approx(20.0)
+    assert glob["scores_std_dev"]["score_penalty"] == pytest.approx(0.25)
+    three = [record("r0", 100.0, 1.0), record("r1", 40.0, 1.0)]
+    std = scores_std_dev(three, 3)["score_route"]
+    assert std == pytest.approx(
+        math.sqrt(((100 - 140 / 3) ** 2 + (40 - 140 / 3) ** 2) / 2)
+    )
+    # the missing route neither fails the global status nor lists an exception
+    assert glob["status"] == "Completed" and "exceptions" not in glob["meta"]
     with pytest.raises(ValueError):
         global_record([record("r0", 80.0, 0.5)], total_routes=0)
 
 
-def test_sample_std() -> None:
-    assert sample_std([1.0, 2.0, 3.0, 4.0]) == pytest.approx(math.sqrt(5.0 / 3.0))
-    assert math.isnan(sample_std([1.0]))
+def test_global_meta_sums_lengths_and_durations() -> None:
+    recs = [record("r0", 100.0, 1.0, 1000.0), record("r1", 50.0, 1.0, 250.0)]
+    recs[1]["meta"].update(duration_game=20.5, duration_system=4.0)
+    meta = global_record(recs)["meta"]
+    assert meta == {
+        "total_length": 1250.0,
+        "duration_game": 21.5,
+        "duration_system": 5.0,
+    }
+
+
+@pytest.mark.parametrize(
+    ("statuses", "total", "expected"),
+    [
+        (["Completed", "Completed"], 2, (EntryStatus.FINISHED, True)),
+        (
+            ["Completed", "Failed - Agent got blocked"],
+            2,
+            (EntryStatus.FINISHED_AGENT_ERRORS, True),
+        ),
+        (["Completed", "Failed"], 2, (EntryStatus.FINISHED, True)),
+        (["Completed"], 2, (EntryStatus.FINISHED_MISSING_DATA, False)),
+        (
+            ["Failed - Agent timed out"],
+            2,
+            (EntryStatus.FINISHED_MISSING_DATA, False),
+        ),
+        (
+            ["Completed", "Failed - Simulation crashed"],
+            2,
+            (EntryStatus.CRASHED, False),
+        ),
+    ],
+)
+def test_entry_status_as_the_leaderboard_writes_it(
+    statuses: list[str], total: int, expected: tuple[EntryStatus, bool]
+) -> None:
+    recs = [record(f"r{i}", 100.0, 1.0, status=st) for i, st in enumerate(statuses)]
+    assert entry_status(recs, total) == expected
+    assert str(expected[0]) in {
+        "Started",
+        "Finished",
+        "Finished with missing data",
+        "Finished with agent errors",
+        "Rejected",
+        "Crashed",
+    }
 
 
 def test_infractions_per_km_both_flavours() -> None:
@@ -808,16 +1033,31 @@ def test_checkpoint_shape_and_json() -> None:
         scorer.update(sample(i * 0.05, 0.5 * i, collisions=hits))
     recs = [scorer.finish(duration_system_s=2.0), record("r1", 100.0, 1.0)]
     partial = checkpoint(recs[:1], 2)
-    assert partial["entry_status"] == "Started" and partial["eligible"] is False
+    assert partial["entry_status"] == "Finished with missing data"
+    assert partial["eligible"] is False
     assert partial["_checkpoint"]["progress"] == [1, 2]
-    full = checkpoint(recs, 2)
+    full = checkpoint(recs, 2, sensors=["carla_opendrive_map", "carla_speedometer"])
     text = json.dumps(full, allow_nan=False)
     assert json.loads(text) == full
-    assert set(full) == {"_checkpoint", "entry_status", "eligible", "values", "labels"}
+    assert set(full) == {
+        "sensors",
+        "_checkpoint",
+        "entry_status",
+        "eligible",
+        "values",
+        "labels",
+    }
+    assert full["sensors"] == ["carla_opendrive_map", "carla_speedometer"]
     assert set(full["_checkpoint"]) == {"global_record", "progress", "records"}
+    # r0 stopped at RC 50 without an agent error ("Failed"): still Finished
     assert full["entry_status"] == "Finished" and full["eligible"] is True
     assert full["labels"] == list(CHECKPOINT_LABELS)
     assert len(full["values"]) == len(full["labels"]) == 12
     # DS mean = (50 * 0.6 + 100) / 2, RC mean = 75, IP mean = 0.8, vehicles 1/0.05 km.
     assert full["values"][:5] == ["65.000", "75.000", "0.800", "0.000", "20.000"]
     assert all(isinstance(v, str) for v in full["values"])
+
+
+def test_checkpoint_refuses_sensor_names_the_leaderboard_tools_do_not_know() -> None:
+    with pytest.raises(ValueError, match="lidar_bev"):
+        checkpoint([record("r0", 100.0, 1.0)], 1, sensors=["carla_lidar", "lidar_bev"])
