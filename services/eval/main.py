@@ -5,6 +5,12 @@ starts a router, ``--parallel`` world services and as many agent stacks on
 free loopback ports (or joins a running stack with ``--join``), drives
 each route, prints a table, and writes ``results.json`` (Leaderboard 1.0
 ``_checkpoint`` shape plus our fields), ``traces/`` and ``plots/``.
+
+The evaluator knows the world only through its messages: route length and
+time budget come with the load reply, the town to draw from ``sim/map``.
+Records are named ``RouteScenario_<n>`` (``n``: the route's position in
+its file) like Leaderboard 1.0's, so its tools read and merge the results
+of partial runs (``--only``); the file's route id stays in ``lead``.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import time
 from pathlib import Path
 
 from schemas.route import RouteSpec
-from schemas.sim import TimeMode
+from schemas.sim import MapData, TimeMode
 from services.common.cli import EXIT_CONFIG, add_logging_arguments
 from services.common.log import configure_logging, get_logger
 from services.common.procs import ProcessGroup
@@ -30,12 +36,12 @@ from services.eval.report import (
     format_table,
     plot_route,
     plot_scores,
+    route_file_id,
     split_trace,
     write_results,
 )
 from services.eval.runner import RouteOutcome, drive_route
 from services.sim.routes_file import RouteFileError, check_routes, load_routes
-from services.sim.scoring import route_timeout_s
 
 __all__ = ["main"]
 
@@ -43,6 +49,29 @@ _log = get_logger("eval")
 
 AGENTS = ("expert",)
 """Agents ``lead eval`` can start."""
+
+_STACK_SENSORS = (
+    "carla_lidar",
+    "carla_camera",
+    "carla_camera",
+    "carla_camera",
+    "carla_gnss",
+    "carla_imu",
+    "carla_speedometer",
+)
+"""The ego sensors of the driving stack (LiDAR BEV, three camera strips, GNSS,
+compass, speed) under the Leaderboard's sensor names."""
+
+AGENT_SENSORS: dict[str, tuple[str, ...]] = {
+    # privileged: the HD map and the true state of every actor, its own pose and speed
+    "expert": ("carla_opendrive_map", "carla_gnss", "carla_imu", "carla_speedometer"),
+    "ad": _STACK_SENSORS,
+    "lead": _STACK_SENSORS,
+}
+"""``sensors`` entry of ``results.json`` per agent (Leaderboard 1.0 names)."""
+
+TownKey = tuple[str, int | None]
+"""A town as a route file names it: name and procedural seed."""
 
 
 def _free_port() -> int:
@@ -101,11 +130,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _start_stack(group: ProcessGroup, endpoint: str, run: str, agent: str) -> None:
+    """Start one world service and the stack of ``agent`` on run id ``run``."""
     common = ["--connect", endpoint, "--run", run, "--log-json"]
     sim = group.start_lead(f"sim-{run}", "sim", *common)
     driver = group.start_lead(f"{agent}-{run}", agent, *common)
     group.wait_ready(sim, "sim ready")
     group.wait_ready(driver, f"{agent} ready")
+
+
+def _plot_routes(
+    outcomes: list[RouteOutcome], maps: dict[TownKey, MapData], out: Path
+) -> None:
+    """One PNG per route, drawn from the map the world service sent."""
+    from services.driving.map_codec import town_from_map
+
+    towns = {}
+    for outcome in outcomes:
+        record = outcome.record
+        name = route_file_id(record)
+        key = (outcome.route.town, outcome.route.town_seed)
+        try:
+            if key not in maps:
+                _log.warning("no map to draw the route on", route=name)
+                continue
+            if key not in towns:
+                towns[key] = town_from_map(maps[key])
+            _, traces = split_trace(record)
+            plot_route(record, traces, out / f"{name}.png", towns[key])
+        except Exception as exc:  # a plot must never lose the results
+            _log.warning("plot failed", route=name, error=str(exc))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -121,10 +174,14 @@ def main(argv: list[str] | None = None) -> int:
     except RouteFileError as exc:
         print(f"lead eval: {exc}", file=sys.stderr)
         return EXIT_CONFIG
-    todo: list[tuple[int, RouteSpec]] = [
-        (i, r)
-        for i, r in enumerate(routes.routes)
-        if args.only is None or r.id in args.only
+    # (position in this evaluation, position in the file, route)
+    todo: list[tuple[int, int, RouteSpec]] = [
+        (k, i, r)
+        for k, (i, r) in enumerate(
+            (i, r)
+            for i, r in enumerate(routes.routes)
+            if args.only is None or r.id in args.only
+        )
     ]
     if not todo:
         print("lead eval: no route selected", file=sys.stderr)
@@ -138,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     buses = []
     started = time.monotonic()
     outcomes: list[RouteOutcome] = []
+    maps: dict[TownKey, MapData] = {}
     try:
         if args.join:
             endpoint = args.connect or "tcp/127.0.0.1:7447"
@@ -153,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
             buses.append(
                 ZenohBus(ZenohSettings(mode="peer", connect=[endpoint]), run=run)
             )
-        work: queue.Queue[tuple[int, RouteSpec]] = queue.Queue()
+        work: queue.Queue[tuple[int, int, RouteSpec]] = queue.Queue()
         for item in todo:
             work.put(item)
         lock = threading.Lock()
@@ -162,25 +220,25 @@ def main(argv: list[str] | None = None) -> int:
         def worker(bus: object) -> None:
             while True:
                 try:
-                    index, route = work.get_nowait()
+                    index, number, route = work.get_nowait()
                 except queue.Empty:
                     return
-                from services.driving.route import plan_route
-                from services.sim.world.towns import load_town
-
-                length = plan_route(
-                    load_town(route.town, route.town_seed), route
-                ).length_m
-                limit = 2.0 * route_timeout_s(length) + 120.0
+                key = (route.town, route.town_seed)
+                with lock:
+                    want_map = not args.no_plots and key not in maps
                 outcome = drive_route(
-                    bus,
+                    bus,  # type: ignore[arg-type]
                     route,
                     index,
+                    route_number=number,
                     seed=args.seed,
-                    wall_limit_s=limit,  # type: ignore[arg-type]
                     time_mode=TimeMode(args.time_mode),
+                    want_map=want_map,
                 )
                 with lock:
+                    if outcome.map is not None:
+                        maps.setdefault(key, outcome.map)
+                        outcome.map = None
                     outcomes.append(outcome)
                     done[0] += 1
                     s = outcome.record["scores"]
@@ -221,14 +279,11 @@ def main(argv: list[str] | None = None) -> int:
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, "
         f"{platform.python_implementation()} {platform.python_version()}",
     }
-    path = write_results(out, records, len(todo), meta)
+    path = write_results(
+        out, records, len(todo), meta, AGENT_SENSORS.get(args.agent, ())
+    )
     if not args.no_plots:
-        for record in records:
-            _, traces = split_trace(record)
-            try:
-                plot_route(record, traces, out / "plots" / f"{record['route_id']}.png")
-            except Exception as exc:  # a plot must never lose the results
-                _log.warning("plot failed", route=record["route_id"], error=str(exc))
+        _plot_routes(outcomes, maps, out / "plots")
         if records:
             plot_scores(records, out / "plots" / "scores.png")
     print()

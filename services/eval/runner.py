@@ -1,8 +1,11 @@
 """Drive routes on a running stack, one at a time per run id.
 
-The runner only talks to ``sim/admin``: load a route, start it, poll its
-status until it ends (bounded by a wall-clock limit derived from the
-route timeout), then fetch the Leaderboard record.
+The runner only talks to the world service through its queryables: it
+loads a route on ``sim/admin`` (the reply carries the route's length and
+Leaderboard time budget, from which the wall-clock limit follows), asks
+``sim/map`` for the town when the caller wants to draw it, starts the
+route, polls its status until it ends, then fetches the Leaderboard record
+and names it as Leaderboard 1.0 does (``RouteScenario_<n>``).
 """
 
 from __future__ import annotations
@@ -12,28 +15,52 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from schemas.route import RouteSpec
-from schemas.sim import AdminOp, AdminReply, AdminRequest, SimState, TimeMode
-from schemas.topics import ADMIN
+from schemas.sim import (
+    AdminOp,
+    AdminReply,
+    AdminRequest,
+    MapData,
+    MapRequest,
+    SimState,
+    TimeMode,
+)
+from schemas.topics import ADMIN, MAP
 from services.common.bus import Bus
 from services.common.errors import QueryError
 from services.common.log import get_logger
 from services.sim.scoring import InfractionKind
 
-__all__ = ["RouteOutcome", "drive_route"]
+__all__ = ["RouteOutcome", "drive_route", "leaderboard_route_id", "wall_limit_s"]
 
 _log = get_logger(__name__)
 
 ADMIN_TIMEOUT_S = 30.0
 POLL_S = 0.25
+WALL_PER_SIM_S = 2.0
+"""Wall-clock seconds allowed per second of the route's sim-time budget."""
+WALL_EXTRA_S = 120.0
+"""Wall-clock seconds allowed on top, for start-up and a slow machine."""
 
 
 @dataclass
 class RouteOutcome:
-    """A finished route: its record and how long it took."""
+    """A finished route: its record, how long it took, and its map if asked for."""
 
     route: RouteSpec
     record: dict
     wall_s: float
+    map: MapData | None = None
+
+
+def leaderboard_route_id(route_number: int) -> str:
+    """The route id Leaderboard 1.0 writes (route_parser: ``RouteScenario_<id>``);
+    ``merge_statistics.py`` sorts records by the number after the underscore."""
+    return f"RouteScenario_{route_number}"
+
+
+def wall_limit_s(route_timeout_s: float) -> float:
+    """Wall-clock limit of a route whose Leaderboard sim-time budget is given."""
+    return WALL_PER_SIM_S * route_timeout_s + WALL_EXTRA_S
 
 
 def _admin(bus: Bus, op: AdminOp, **kwargs: object) -> AdminReply:
@@ -52,18 +79,50 @@ def _failed_record(route: RouteSpec, index: int, status: str) -> dict:
     }
 
 
+def _named(record: dict, route: RouteSpec, index: int, route_number: int) -> dict:
+    """The record under its Leaderboard name and evaluation index, with the route
+    file's id kept beside it in ``lead``."""
+    record["index"] = index
+    record["route_id"] = leaderboard_route_id(route_number)
+    record.setdefault("lead", {})["route_file_id"] = route.id
+    return record
+
+
+def _fetch_map(bus: Bus, route: RouteSpec) -> MapData | None:
+    try:
+        return bus.get(MAP, MapRequest(), timeout_s=ADMIN_TIMEOUT_S)
+    except QueryError as exc:  # only the plot needs it
+        _log.warning("no map for the plot", route=route.id, error=str(exc))
+        return None
+
+
 def drive_route(
     bus: Bus,
     route: RouteSpec,
     index: int,
     *,
+    route_number: int | None = None,
     seed: int,
-    wall_limit_s: float,
     time_mode: TimeMode = TimeMode.LOCKSTEP,
+    want_map: bool = False,
     on_progress: Callable[[float, float], None] | None = None,
 ) -> RouteOutcome:
-    """Run one route to its end and return its record (never hangs)."""
+    """Run one route to its end and return its record (never hangs).
+
+    Args:
+        index: position of the route in this evaluation (the record's ``index``).
+        route_number: position of the route in its file, the ``<n>`` of its
+            ``RouteScenario_<n>`` id (default: ``index``).
+        want_map: also fetch the town's map from ``sim/map`` (for the plots).
+    """
     started = time.monotonic()
+    number = index if route_number is None else route_number
+    town_map: MapData | None = None
+
+    def failed(status: str, wall_s: float = 0.0) -> RouteOutcome:
+        record = _named(_failed_record(route, index, status), route, index, number)
+        return RouteOutcome(route, record, wall_s, town_map)
+
     try:
         if not bus.wait_for_server(ADMIN, 30.0):
             raise QueryError("no world service answers sim/admin")
@@ -71,15 +130,14 @@ def drive_route(
             bus, AdminOp.LOAD_ROUTE, route=route, seed=seed, time_mode=time_mode
         )
         if not reply.ok:
-            return RouteOutcome(
-                route, _failed_record(route, index, f"Failed - {reply.message}"), 0.0
-            )
+            return failed(f"Failed - {reply.message}")
+        limit_s = wall_limit_s(reply.status.route_timeout_s)
+        if want_map:
+            town_map = _fetch_map(bus, route)
         reply = _admin(bus, AdminOp.START)
         if not reply.ok:
-            return RouteOutcome(
-                route, _failed_record(route, index, f"Failed - {reply.message}"), 0.0
-            )
-        deadline = started + wall_limit_s
+            return failed(f"Failed - {reply.message}")
+        deadline = started + limit_s
         while True:
             status = _admin(bus, AdminOp.STATUS).status
             if on_progress is not None:
@@ -90,7 +148,7 @@ def drive_route(
                 _log.warning(
                     "route exceeded its wall-clock limit",
                     route=route.id,
-                    limit_s=wall_limit_s,
+                    limit_s=limit_s,
                 )
                 _admin(bus, AdminOp.STOP)
                 break
@@ -103,6 +161,10 @@ def drive_route(
         )
     except QueryError as exc:
         _log.error("route failed on the bus", route=route.id, error=str(exc))
-        record = _failed_record(route, index, "Failed - Simulation crashed")
-    record["index"] = index
-    return RouteOutcome(route, record, time.monotonic() - started)
+        return failed("Failed - Simulation crashed", time.monotonic() - started)
+    return RouteOutcome(
+        route,
+        _named(record, route, index, number),
+        time.monotonic() - started,
+        town_map,
+    )

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.contract.lb1_results import ResultsFile
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -64,6 +66,18 @@ def test_render_draws_towns_and_routes(tmp_path: Path) -> None:
     assert lead("sim", "render", "--town", "town99", "--out", str(out)).returncode == 2
 
 
+def test_python_m_services_eval_is_lead_eval() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "services.eval", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "usage: lead eval" in result.stdout and "--routes" in result.stdout
+
+
 def test_help_lists_the_working_commands() -> None:
     out = lead("--help").stdout
     for name in ("router", "sim", "expert", "eval"):
@@ -91,12 +105,22 @@ def test_eval_with_the_expert_writes_leaderboard_results(tmp_path: Path) -> None
     )
     assert result.returncode == 0, result.stdout + result.stderr
     data = json.loads((out / "results.json").read_text())
+    ResultsFile.model_validate(data)  # what the Leaderboard 1.0 tools read
     checkpoint = data["_checkpoint"]
     assert checkpoint["progress"] == [2, 2]
-    assert {r["route_id"] for r in checkpoint["records"]} == {
-        "dev-town02-grid",
-        "dev-town01-broken-down",
-    }
+    assert [
+        (r["index"], r["route_id"], r["lead"]["route_file_id"])
+        for r in checkpoint["records"]
+    ] == [
+        (0, "RouteScenario_0", "dev-town02-grid"),
+        (1, "RouteScenario_1", "dev-town01-broken-down"),
+    ]
+    assert data["sensors"] == [
+        "carla_opendrive_map",
+        "carla_gnss",
+        "carla_imu",
+        "carla_speedometer",
+    ]
     for record in checkpoint["records"]:
         assert record["status"] == "Completed"
         assert set(record["scores"]) == {
@@ -108,4 +132,6 @@ def test_eval_with_the_expert_writes_leaderboard_results(tmp_path: Path) -> None
     assert data["labels"][0] == "Avg. driving score"
     assert (out / "plots" / "scores.png").exists()
     assert (out / "traces" / "dev-town02-grid.json").exists()
+    # drawn from the map the world service sent
+    assert (out / "plots" / "dev-town01-broken-down.png").stat().st_size > 10_000
     assert "GLOBAL" in result.stdout
