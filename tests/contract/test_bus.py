@@ -88,8 +88,10 @@ def test_garbage_is_dropped_and_valid_messages_keep_flowing(bus_pair) -> None:
 def test_latest_only_topic_keeps_the_newest(bus_pair) -> None:
     """Sensors are latest-only: a slow reader gets the newest frame, not a backlog.
 
-    The topic may drop frames under congestion (DROP), so the test compares
-    with the newest frame that arrived rather than the newest sent.
+    Several frames arrive before the reader looks; its next plain read must be
+    the newest of them with nothing older queued behind it (a FIFO queue would
+    hand out the oldest first). The topic may drop frames under congestion
+    (DROP), so "newest" is the newest that arrived.
     """
     from tests.contract.test_codec import sensor_frame
 
@@ -103,9 +105,9 @@ def test_latest_only_topic_keeps_the_newest(bus_pair) -> None:
     deadline = time.monotonic() + WAIT_S
     while (sub.last is None or sub.last.tick != 3) and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert sub.received >= 1
-    newest = sub.latest()
-    assert newest is not None and newest.tick == sub.last.tick
+    assert sub.received >= 2  # a backlog could have formed
+    first = sub.recv(0.0)
+    assert first is not None and first.tick == sub.last.tick
     assert sub.try_recv() is None
     assert sub.overflowed == 0  # latest-only replaces, it never counts overflow
 
@@ -225,17 +227,33 @@ def test_closing_a_session_removes_its_tokens(bus_pair) -> None:
 
 
 def test_runs_are_isolated(bus_pair) -> None:
+    """The same key under another run id is another channel: two sessions of run
+    "other" hear each other (the positive control), a session of run "test" on
+    the same network hears nothing of it."""
     a, b = bus_pair
-    other = type(a)(a.network, run="other") if hasattr(a, "network") else None
-    if other is None:
+    if hasattr(a, "network"):
+        other = type(a)(a.network, run="other")
+        other_reader = type(a)(a.network, run="other")
+    else:
         from tests.conftest import zenoh_peer
 
         other = zenoh_peer(a.settings.connect[0], run="other")
+        other_reader = zenoh_peer(a.settings.connect[0], run="other")
     try:
         sub = b.subscribe(CONTROL)
+        own = a.publisher(CONTROL)
+        assert own.wait_for_subscribers(WAIT_S)  # b's subscription is in place
+        control = other_reader.subscribe(CONTROL)
         pub = other.publisher(CONTROL)
-        time.sleep(0.2)
+        assert pub.wait_for_subscribers(WAIT_S)
         pub.put(cmd(9))
+        got = control.recv(WAIT_S)
+        assert got is not None and got.tick == 9
         assert sub.recv(0.3) is None
+        # while the same run id reaches b
+        own.put(cmd(10))
+        mine = sub.recv(WAIT_S)
+        assert mine is not None and mine.tick == 10
     finally:
         other.close()
+        other_reader.close()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import contextlib
-import time
+import math
 
 import msgpack
 import numpy as np
@@ -128,13 +128,18 @@ def test_wrong_dtype_is_refused_at_construction() -> None:
 sensor_frame = sample_sensor_frame
 
 
-def test_sensor_frame_codec_cost_is_reported() -> None:
-    """Not a timing assertion: prints the figure `lead bench` also reports."""
+def test_sensor_frame_travels_as_its_array_bytes_plus_a_small_header() -> None:
+    """What keeps the figure `lead bench` reports low: arrays go as raw bytes,
+    never element by element, and come back equal."""
+    from services.eval.bench import _codec_us
+
     frame = sensor_frame()
-    n = 200
-    start = time.perf_counter()
-    for _ in range(n):
-        decode(encode(frame), SensorFrame)
-    per_round_trip_us = (time.perf_counter() - start) / n * 1e6
+    payload = encode(frame)
+    arrays = [v for v in frame.__dict__.values() if isinstance(v, np.ndarray)]
+    raw_bytes = sum(a.nbytes for a in arrays)
+    assert raw_bytes > 50_000
+    assert raw_bytes <= len(payload) <= raw_bytes + 1024
+    assert decode(payload, SensorFrame) == frame
+    per_round_trip_us = _codec_us(20)
+    assert math.isfinite(per_round_trip_us)
     print(f"SensorFrame encode+decode: {per_round_trip_us:.0f} us")
-    assert per_round_trip_us > 0

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 
 from schemas import ControlCommand, SimEvent
 from schemas.sim import EventKind
 from schemas.topics import CONTROL, EVENTS
+from services.common import log
 from services.common.fake_bus import FakeBus, FakeNetwork
 from services.common.log import RateLimiter
 
@@ -49,11 +52,22 @@ def test_closed_subscription_wakes_waiters() -> None:
     assert sub.recv(5.0) is None
 
 
-def test_rate_limiter_allows_one_per_interval_and_counts_the_rest() -> None:
-    limiter = RateLimiter(interval_s=60.0)
+def test_rate_limiter_allows_one_per_interval_and_counts_the_rest(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    now = [100.0]
+    monkeypatch.setattr(log, "time", SimpleNamespace(monotonic=lambda: now[0]))
+    limiter = RateLimiter(interval_s=1.0)
     assert limiter.allow("k") == (True, 0)
+    now[0] += 0.5
     assert limiter.allow("k") == (False, 0)
     assert limiter.allow("k") == (False, 0)
+    assert limiter.allow("other") == (True, 0)  # keys are limited apart
+    now[0] += 0.6  # 1.1 s after the first: allowed, and the two held back are told
+    assert limiter.allow("k") == (True, 2)
+    assert limiter.allow("k") == (False, 0)
+    now[0] += 1.0
+    assert limiter.allow("k") == (True, 1)  # the count restarts after each report
     assert limiter.allow("other") == (True, 0)
 
 
