@@ -78,6 +78,31 @@ def test_python_m_services_eval_is_lead_eval() -> None:
     assert "usage: lead eval" in result.stdout and "--routes" in result.stdout
 
 
+def test_a_python_without_venv_gets_a_clear_message(tmp_path: Path) -> None:
+    """Debian's python3 without python3-venv cannot make the environment."""
+    fake = tmp_path / "python3"
+    fake.write_text(
+        "#!/bin/sh\n"
+        'case "$*" in *ensurepip*) echo "No module named ensurepip" >&2; exit 1;;'
+        " esac\n"
+        f'exec {sys.executable} "$@"\n'
+    )
+    fake.chmod(0o755)
+    venv = tmp_path / "venv"
+    result = subprocess.run(
+        ["bash", "-c", "source deploy/_venv.sh && lead_ensure_venv"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+        env={"PATH": "/usr/bin:/bin", "PYTHON": str(fake), "LEAD_VENV": str(venv)},
+    )
+    assert result.returncode == 1
+    version = f"{sys.version_info[0]}.{sys.version_info[1]}"
+    assert f"apt-get install python{version}-venv" in result.stderr
+    assert not venv.exists()
+
+
 def test_help_lists_the_working_commands() -> None:
     out = lead("--help").stdout
     for name in ("router", "sim", "expert", "eval"):
