@@ -484,7 +484,9 @@ class RouteRecord(Message):
 
     SCHEMA = "RouteRecord"
 
-    index: int = Field(ge=0, description="position of the route in its file")
+    index: int = Field(
+        ge=0, description="position of the route in its evaluation (LB1 resume order)"
+    )
     route_id: str
     status: str
     infractions: dict[str, list[str]]
