@@ -20,6 +20,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "run the world service; `lead sim render` draws a town",
     ),
     "expert": ("services.sim.expert_main", "drive routes with the privileged expert"),
+    "worker": (
+        "services.slow_llm.main",
+        "run an LLM worker of the slow system (rule-based or OpenAI-compatible)",
+    ),
     "eval": (
         "services.eval.main",
         "drive every route of a file and score it like Leaderboard 1.0",

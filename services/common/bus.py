@@ -321,8 +321,22 @@ class Server(Generic[M, R]):
         self._dispatcher.start()
 
     def feed(self, query: RawQuery) -> None:
-        """Transport entry point; never blocks."""
-        self._intake.put(query)
+        """Transport entry point; never blocks.
+
+        Once closed, the dispatcher is gone: a late query is refused with
+        ``shutting_down`` from a short-lived thread (not from the
+        transport's own thread, which must not call the transport).
+        """
+        with self._lock:
+            if not self._closed:
+                self._intake.put(query)
+                return
+        threading.Thread(
+            target=self._fail,
+            args=(query, FailureKind.SHUTTING_DOWN, "server is shutting down"),
+            name=f"refuse-{self.topic.name}",
+            daemon=True,
+        ).start()
 
     def _dispatch(self) -> None:
         while (query := self._intake.get()) is not None:
@@ -395,7 +409,9 @@ class Server(Generic[M, R]):
             if self._closed:
                 return
             self._closed = True
-        self._intake.put(None)
+            # under the lock: every query fed before this is queued before
+            # the sentinel, every later one takes feed's refusal path
+            self._intake.put(None)
         self._dispatcher.join(timeout=timeout_s)
         self._pool.shutdown(wait=False)
         deadline = time.monotonic() + timeout_s
