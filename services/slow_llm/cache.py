@@ -1,8 +1,11 @@
 """A sqlite response cache, so a run with a real model repeats exactly.
 
-Keyed by a SHA-256 of (server, model, the full messages, the request
-format and the sampling settings): the same prompt sent the same way gets
-the same answer back without asking the server again. Only answers are
+Keyed by a SHA-256 of (model, the full messages, the request format and
+the sampling settings): the same prompt sent the same way gets the same
+answer back without asking a server again. The server's address is not
+part of the key, so workers on several hosts serving the same model share
+answers, and a repeated run hits the cache whichever worker a query
+reaches. Only answers are
 stored (a 200 reply with content), never errors or timeouts, so a flaky
 server cannot poison a later run. Safe for several worker threads (one
 connection behind a lock) and for several processes (sqlite WAL).
@@ -47,7 +50,6 @@ class CachedAnswer:
 
 def cache_key(
     *,
-    server: str,
     model: str,
     messages: list[dict[str, str]],
     request_format: str,
@@ -56,7 +58,6 @@ def cache_key(
     """The hash that identifies one request."""
     blob = json.dumps(
         {
-            "server": server,
             "model": model,
             "messages": messages,
             "format": request_format,

@@ -97,6 +97,13 @@ def worker_config(args: argparse.Namespace) -> WorkerConfig:
     return load_config(WorkerConfig, args.settings, [*args.overrides, *overrides])
 
 
+def _cache_path(config: WorkerConfig) -> Path | None:
+    """The response cache file in use (the rule backend has none)."""
+    if config.backend != "openai" or not config.cache:
+        return None
+    return config.cache_path or default_cache_path()
+
+
 def _backend(config: WorkerConfig) -> Any:
     from services.slow_llm.backend import RuleBackend
 
@@ -106,8 +113,8 @@ def _backend(config: WorkerConfig) -> Any:
     from services.slow_llm.openai_backend import OpenAIBackend
 
     cache = None
-    if config.cache:
-        path = config.cache_path or default_cache_path()
+    path = _cache_path(config)
+    if path is not None:
         try:
             cache = ResponseCache(path)
         except Exception as exc:  # sqlite3.Error, OSError
@@ -134,6 +141,8 @@ def _serve(args: argparse.Namespace, shutdown: Shutdown) -> int:
         reply_margin_s=config.reply_margin_s,
         max_deadline_s=config.max_deadline_s,
     )
+    # a client with `connect.timeout_ms: -1` waits here until the router answers
+    _log.info("connecting", id=worker_id, session=describe(settings))
     try:
         bus = ZenohBus(settings, run=args.run)
     except BaseException:
@@ -149,8 +158,7 @@ def _serve(args: argparse.Namespace, shutdown: Shutdown) -> int:
             model=backend.model,
             server=getattr(backend, "server", None),
             concurrency=config.concurrency,
-            cache=str(getattr(getattr(backend, "_cache", None), "path", "")) or None,
-            session=describe(settings),
+            cache=str(_cache_path(config)) if _cache_path(config) else None,
         )
         print("worker ready", flush=True)
         while not shutdown.wait(config.summary_interval_s):

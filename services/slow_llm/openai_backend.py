@@ -255,7 +255,6 @@ class OpenAIBackend:
 
     def _key_for(self, prompt: Prompt, fmt: RequestFormat) -> str:
         return cache_key(
-            server=self.server,
             model=self.model,
             messages=prompt.messages(),
             request_format=f"{fmt.value}:{json.dumps(prompt.schema, sort_keys=True)}"

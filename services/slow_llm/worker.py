@@ -74,6 +74,7 @@ class WorkerStats:
                 "prompt_tokens": self.prompt_tokens,
                 "completion_tokens": self.completion_tokens,
                 "decisions": dict(self.decisions),
+                "fallback_reasons": dict(self.reasons.most_common(5)),
             }
         if lat:
             out["latency_ms"] = {

@@ -436,3 +436,13 @@ def test_a_broken_cache_file_is_survived(harness: Harness) -> None:
     reply = harness.ask(harness.backend(server.base_url, cache=cache))
     assert reply.valid and not reply.cache_hit
     assert cache.errors >= 2
+
+
+def test_workers_serving_the_same_model_share_the_cache(harness: Harness) -> None:
+    path = harness.tmp_path / "cache.sqlite"
+    a = harness.server([chat(GOOD_TEXT)])
+    b = harness.server([chat(json.dumps({**GOOD, "decision": "HOLD"}))])
+    first = harness.ask(harness.backend(a.base_url, cache=ResponseCache(path)))
+    second = harness.ask(harness.backend(b.base_url, cache=ResponseCache(path)))
+    assert second.cache_hit and second.decision is first.decision
+    assert not b.requests
