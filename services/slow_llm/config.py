@@ -57,6 +57,9 @@ class OpenAISettings(ServiceConfig):
     retry_after_max_s: float = Field(
         default=120.0, gt=0.0, description="longer Retry-After waits are not honoured"
     )
+    trust_env: bool = Field(
+        default=True, description="honour HTTP(S)_PROXY / NO_PROXY and .netrc"
+    )
     extra_body: dict[str, Any] = Field(
         default_factory=dict, description="extra request fields (server-specific)"
     )

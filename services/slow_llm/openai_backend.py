@@ -179,7 +179,7 @@ class OpenAIBackend:
                 timeout=httpx.Timeout(
                     settings.read_timeout_s, connect=settings.connect_timeout_s
                 ),
-                trust_env=False,
+                trust_env=settings.trust_env,
             )
 
         self._client = self._run(make_client(), 10.0)

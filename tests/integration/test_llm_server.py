@@ -264,7 +264,12 @@ def llama_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
                     + (folder / "server.log").read_text(errors="replace")[-3000:]
                 )
             try:
-                if httpx.get(f"{base_url}/models", timeout=2.0).status_code == 200:
+                if (
+                    httpx.get(
+                        f"{base_url}/models", timeout=2.0, trust_env=False
+                    ).status_code
+                    == 200
+                ):
                     break
             except httpx.HTTPError:
                 pass
@@ -289,6 +294,7 @@ def _backend(base_url: str, cache: ResponseCache | None, **settings) -> OpenAIBa
             model="tiny-random",
             max_tokens=48,
             read_timeout_s=300.0,
+            trust_env=False,
             **settings,
         ),
         api_key=None,

@@ -96,7 +96,7 @@ def test_a_client_mode_worker_answers_busy_beyond_its_concurrency(
             "--concurrency", "1", "--no-cache",
             "--mode", "client", "--connect", router_endpoint,
             "--log-json", "--log-level", "debug",
-            "--set", "summary_interval_s=0.3",
+            "--set", "summary_interval_s=0.3", "--set", "openai.trust_env=false",
             env={"OPENAI_API_KEY": KEY},
         )  # fmt: skip
         procs.wait_ready(child, "worker ready", 60.0)

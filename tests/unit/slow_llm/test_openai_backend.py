@@ -7,9 +7,11 @@ captured output and no reply.
 
 from __future__ import annotations
 
+import email.utils
 import json
 import logging
 import time
+from datetime import UTC, datetime, timedelta
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -56,7 +58,12 @@ class Harness:
     def backend(
         self, base_url: str, cache: ResponseCache | None = None, **settings: Any
     ) -> OpenAIBackend:
-        values = {"backoff_base_s": 0.05, "backoff_max_s": 0.2, **settings}
+        values = {
+            "backoff_base_s": 0.05,
+            "backoff_max_s": 0.2,
+            "trust_env": False,  # loopback only, whatever proxy the machine has
+            **settings,
+        }
         backend = OpenAIBackend(
             OpenAISettings(base_url=base_url, model="scripted-model", **values),
             api_key=KEY,
@@ -446,3 +453,12 @@ def test_workers_serving_the_same_model_share_the_cache(harness: Harness) -> Non
     second = harness.ask(harness.backend(b.base_url, cache=ResponseCache(path)))
     assert second.cache_hit and second.decision is first.decision
     assert not b.requests
+
+
+def test_retry_after_as_an_http_date(harness: Harness) -> None:
+    when = email.utils.format_datetime(
+        datetime.now(UTC) + timedelta(seconds=1), usegmt=True
+    )
+    server = harness.server([error(429, "later", retry_after=when), chat(GOOD_TEXT)])
+    reply = harness.ask(harness.backend(server.base_url))
+    assert reply.valid and len(server.requests) == 2

@@ -207,6 +207,7 @@ def test_openai_backend_takes_its_key_from_the_named_variable(
             [
                 "--id", "w", "--backend", "openai", "--base-url", server.base_url,
                 "--api-key-env", "LEAD_TEST_LLM_KEY", "--cache", str(tmp_path / "c"),
+                "--set", "openai.trust_env=false",
             ]
         )  # fmt: skip
         backend = _backend(worker_config(args))
