@@ -6,7 +6,7 @@ format fallbacks the backend must still end in a valid decision or in a
 HOLD whose reason is recorded.
 
 ``llama-cpp-python`` has no CPU wheel on the package index, so it is built
-from source once (a few minutes on two cores) into ``~/.cache/lead-wheels``
+from source once (about 11 CPU-minutes) into ``~/.cache/lead-wheels``
 and installed, with its pinned server dependencies, into a virtualenv of
 its own under ``~/.cache/lead-llama-server`` (outside the clone, beside
 nothing of the project's). Later runs find both and start at once. The
@@ -61,8 +61,6 @@ CMAKE_ARGS = " ".join(
         "-DLLAMA_BUILD_EXAMPLES=OFF",
         "-DLLAMA_BUILD_TOOLS=OFF",
         "-DLLAMA_BUILD_SERVER=OFF",
-        "-DCMAKE_C_FLAGS_RELEASE=-O1",  # compile time matters here, speed does not
-        "-DCMAKE_CXX_FLAGS_RELEASE=-O1",
     )
 )
 CACHE_ROOT = Path.home() / ".cache"
@@ -314,8 +312,8 @@ def test_garbage_from_a_real_server_ends_in_a_valid_decision_or_recorded_hold(
     try:
         reply = worker.handle(query)
         # llama-cpp-python's request model knows only "text" and "json_object":
-        # json_schema is refused (HTTP 422), json_object with the schema is
-        # taken and turned into a grammar, and remembered
+        # json_schema is refused (HTTP 500 naming response_format), json_object
+        # with the schema is taken and turned into a grammar, and remembered
         assert backend.start_format() is RequestFormat.JSON_OBJECT_SCHEMA
         assert reply.decision in query.offered
         if reply.valid:
@@ -337,7 +335,7 @@ def test_garbage_from_a_real_server_ends_in_a_valid_decision_or_recorded_hold(
 
 @pytest.mark.slow
 @pytest.mark.timeout(BUILD_TIMEOUT_S + 600)
-def test_without_a_schema_the_ladder_reaches_plain_text(
+def test_a_json_grammar_without_the_schema_ends_valid_or_in_a_recorded_hold(
     llama_server: str,
 ) -> None:
     query = exemplar_query().model_copy(update={"deadline_s": 240.0})
@@ -347,9 +345,12 @@ def test_without_a_schema_the_ladder_reaches_plain_text(
         reply = worker.handle(query)
     finally:
         worker.close()
-    # unconstrained garbage: a valid id only by luck, else HOLD with a reason
+    # any JSON, or failing that text: a valid id only by luck, else HOLD
+    # with the reason (a JSON object without a decision moves on to text)
+    assert backend.start_format() in (RequestFormat.JSON_OBJECT, RequestFormat.TEXT)
     assert reply.decision in query.offered
     assert reply.valid or (reply.decision is Decision.HOLD and reply.fallback_reason)
+    assert reply.prompt_tokens > 1000
 
 
 if __name__ == "__main__":
