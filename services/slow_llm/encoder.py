@@ -19,6 +19,7 @@ than a language model reading the text.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass, field
@@ -341,104 +342,103 @@ def _lane_of(
     return k if abs(k) in offsets else None
 
 
+def _perceive(
+    row: int, obj: np.ndarray, query: SceneQuery
+) -> tuple[float, Participant] | None:
+    """One object row as an (unlabelled) participant and its gap, or None
+    when it is left out (broken, too weak, too far)."""
+    w = query.lane_width_m
+    x, y = float(obj[_COL["x_m"]]), float(obj[_COL["y_m"]])
+    yaw, speed = float(obj[_COL["yaw_rad"]]), max(float(obj[_COL["speed_mps"]]), 0.0)
+    length, width = float(obj[_COL["length_m"]]), float(obj[_COL["width_m"]])
+    score = float(obj[_COL["score"]])
+    holder = row == query.holder_index
+    if not all(map(math.isfinite, (x, y, yaw, speed, length, width, score))):
+        return None
+    if not holder and (score < MIN_SCORE or math.hypot(x, y) > MAX_RANGE_M):
+        return None
+    try:
+        kind = ActorKind(round(float(obj[_COL["kind"]])))
+    except ValueError:
+        kind = ActorKind.STATIC
+    # lateral position from the ego's lane centre, left positive
+    d = y + query.lateral_offset_m
+    half_lat = _lateral_half_extent(yaw, length, width)
+    gap = max(
+        0.0,
+        math.hypot(x, y) - EGO_LENGTH_M / 2 - _along_half_extent(yaw, length, width),
+    )
+    free_left = min(max(w / 2 - (d + half_lat), 0.0), w)
+    free_right = min(max((d - half_lat) + w / 2, 0.0), w)
+    overlap = min(d + half_lat, w / 2) - max(d - half_lat, -w / 2)
+    open_left, open_right = free_left >= OPEN_SIDE_M, free_right >= OPEN_SIDE_M
+    if overlap <= 0.05:
+        occupancy = Occupancy.NONE
+    elif open_left and open_right:
+        occupancy = Occupancy.MIDDLE
+    elif open_left:
+        occupancy = Occupancy.RIGHT_PART
+    elif open_right:
+        occupancy = Occupancy.LEFT_PART
+    else:
+        occupancy = Occupancy.FULL
+    in_lane = occupancy is not Occupancy.NONE
+    nudge_m = abs(DECISION_TABLE[Decision.NUDGE_LEFT].offset_m)
+    # motion relative to the ego: closing rate along the line of sight
+    vx = speed * math.cos(yaw) - query.ego_speed_mps
+    vy = speed * math.sin(yaw)
+    dist = math.hypot(x, y)
+    closing_rate = -(vx * x + vy * y) / dist if dist > 1e-6 else 0.0
+    closing = None
+    if speed < STILL_MPS:
+        motion = Motion.STILL
+    elif closing_rate > 0.5:
+        motion, closing = Motion.APPROACHING, Closing.of(gap / closing_rate)
+    elif closing_rate < -0.5:
+        motion = Motion.RECEDING
+    else:
+        motion = Motion.PASSING
+    participant = Participant(
+        label="",
+        row=row,
+        kind=kind,
+        large=length > 6.5 or (kind is ActorKind.STATIC and max(length, width) > 2.5),
+        lane=0 if in_lane else _lane_of(d, w, query.road.adjacent),
+        side=None if abs(d) < 0.5 else (LaneSide.LEFT if d > 0 else LaneSide.RIGHT),
+        ahead=x > EGO_LENGTH_M / 2 + 0.5,
+        behind=x < -(EGO_LENGTH_M / 2 + 0.5),
+        occupancy=occupancy,
+        room_left=_room(free_left, w, nudge_m) if in_lane else Room.FREE,
+        room_right=_room(free_right, w, nudge_m) if in_lane else Room.FREE,
+        free_left_m=_round_half(free_left),
+        free_right_m=_round_half(free_right),
+        distance=Distance.of(gap),
+        heading=Heading.of(yaw),
+        speed=Speed.of(speed),
+        motion=motion,
+        closing=closing,
+        towards_lane=not in_lane and speed >= STILL_MPS and (-vy * d) > 0.3,
+        uncertain=score < UNCERTAIN_SCORE,
+        holder=holder,
+    )
+    return gap, participant
+
+
 def describe(query: SceneQuery) -> Scene:
     """The attenuated facts of a query (pure)."""
     road = query.road
-    w = query.lane_width_m
-    nudge_m = abs(DECISION_TABLE[Decision.NUDGE_LEFT].offset_m)
-    rows: list[tuple[float, int, dict[str, object]]] = []
     objects = np.asarray(query.objects, dtype=np.float64).reshape(-1, len(_COL))
-    for row, obj in enumerate(objects):
-        x, y = float(obj[_COL["x_m"]]), float(obj[_COL["y_m"]])
-        yaw, speed = float(obj[_COL["yaw_rad"]]), max(float(obj[_COL["speed_mps"]]), 0)
-        length, width = float(obj[_COL["length_m"]]), float(obj[_COL["width_m"]])
-        score = float(obj[_COL["score"]])
-        try:
-            kind = ActorKind(round(float(obj[_COL["kind"]])))
-        except ValueError:
-            kind = ActorKind.STATIC
-        holder = row == query.holder_index
-        if not all(map(math.isfinite, (x, y, yaw, speed, length, width, score))):
-            continue
-        if not holder and (score < MIN_SCORE or math.hypot(x, y) > MAX_RANGE_M):
-            continue
-        # lateral position from the ego's lane centre, left positive
-        d = y + query.lateral_offset_m
-        half_lat = _lateral_half_extent(yaw, length, width)
-        half_along = _along_half_extent(yaw, length, width)
-        gap = max(0.0, math.hypot(x, y) - EGO_LENGTH_M / 2 - half_along)
-        free_left = min(max(w / 2 - (d + half_lat), 0.0), w)
-        free_right = min(max((d - half_lat) + w / 2, 0.0), w)
-        overlap = min(d + half_lat, w / 2) - max(d - half_lat, -w / 2)
-        open_left, open_right = free_left >= OPEN_SIDE_M, free_right >= OPEN_SIDE_M
-        if overlap <= 0.05:
-            occupancy = Occupancy.NONE
-        elif open_left and open_right:
-            occupancy = Occupancy.MIDDLE
-        elif open_left:
-            occupancy = Occupancy.RIGHT_PART
-        elif open_right:
-            occupancy = Occupancy.LEFT_PART
-        else:
-            occupancy = Occupancy.FULL
-        lane = 0 if occupancy is not Occupancy.NONE else _lane_of(d, w, road.adjacent)
-        vx = speed * math.cos(yaw) - query.ego_speed_mps
-        vy = speed * math.sin(yaw)
-        dist = math.hypot(x, y)
-        closing_rate = -(vx * x + vy * y) / dist if dist > 1e-6 else 0.0
-        if speed < STILL_MPS:
-            motion, closing = Motion.STILL, None
-        elif closing_rate > 0.5:
-            motion = Motion.APPROACHING
-            closing = Closing.of(gap / closing_rate)
-        elif closing_rate < -0.5:
-            motion, closing = Motion.RECEDING, None
-        else:
-            motion, closing = Motion.PASSING, None
-        towards = occupancy is Occupancy.NONE and speed >= STILL_MPS and (-vy * d) > 0.3
-        facts: dict[str, object] = {
-            "row": row,
-            "kind": kind,
-            "large": length > 6.5
-            or (kind is ActorKind.STATIC and max(length, width) > 2.5),
-            "lane": lane,
-            "side": None
-            if abs(d) < 0.5
-            else (LaneSide.LEFT if d > 0 else LaneSide.RIGHT),
-            "ahead": x > EGO_LENGTH_M / 2 + 0.5,
-            "behind": x < -(EGO_LENGTH_M / 2 + 0.5),
-            "occupancy": occupancy,
-            "room_left": _room(free_left, w, nudge_m)
-            if occupancy is not Occupancy.NONE
-            else Room.FREE,
-            "room_right": _room(free_right, w, nudge_m)
-            if occupancy is not Occupancy.NONE
-            else Room.FREE,
-            "free_left_m": _round_half(free_left),
-            "free_right_m": _round_half(free_right),
-            "distance": Distance.of(gap),
-            "heading": Heading.of(yaw),
-            "speed": Speed.of(speed),
-            "motion": motion,
-            "closing": closing,
-            "towards_lane": towards,
-            "uncertain": score < UNCERTAIN_SCORE,
-            "holder": holder,
-        }
-        rows.append((gap, row, facts))
+    seen = [p for row, obj in enumerate(objects) if (p := _perceive(row, obj, query))]
     # movers are never crowded out by a row of cones: keep the holder, then
     # moving classes, then static objects, nearest first; list by distance
-    rows.sort(
-        key=lambda r: (not r[2]["holder"], r[2]["kind"] is ActorKind.STATIC, r[0])
-    )
-    rows = sorted(
-        rows[:MAX_PARTICIPANTS], key=lambda r: (not r[2]["holder"], r[0], r[1])
+    seen.sort(key=lambda gp: (not gp[1].holder, gp[1].kind is ActorKind.STATIC, gp[0]))
+    kept = sorted(
+        seen[:MAX_PARTICIPANTS], key=lambda gp: (not gp[1].holder, gp[0], gp[1].row)
     )
     participants = [
-        Participant(label=f"P{i + 1}", **facts)  # type: ignore[arg-type]
-        for i, (_, _, facts) in enumerate(rows)
+        dataclasses.replace(p, label=f"P{i + 1}") for i, (_, p) in enumerate(kept)
     ]
-    gaps = {p.label: g for p, (g, _, _) in zip(participants, rows, strict=True)}
+    gaps = {p.label: g for p, (g, _) in zip(participants, kept, strict=True)}
     blockage, queue = _blockage(participants, gaps, objects)
     junction_ahead = (
         Distance.of(road.distance_to_junction_m)
@@ -451,7 +451,7 @@ def describe(query: SceneQuery) -> Scene:
         junction_rule=query.junction_rule,
         lane_index=query.lane_index,
         lane_count=query.lane_count,
-        lane_width_m=_round_half(w),
+        lane_width_m=_round_half(query.lane_width_m),
         left=_adjacent(road.adjacent, LaneSide.LEFT),
         right=_adjacent(road.adjacent, LaneSide.RIGHT),
         signal_ahead=road.signal_ahead,

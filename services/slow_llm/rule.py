@@ -79,18 +79,18 @@ def _blocks_lane(
     ahead lasting ``pass_time_s``, or None."""
     beside = not p.ahead and not p.behind
     if beside:
-        return f"{_who(p)} is right beside you in it"
+        return f"{_who(p)} is right beside me in it"
     if p.ahead and p.distance.low_m <= zone_m:
         if p.motion is Motion.RECEDING and p.speed not in (Speed.STILL, Speed.CRAWL):
             return None
-        return f"{_who(p)} is in it where you would drive"
+        return f"{_who(p)} is in it where I would drive"
     if (
         p.motion is Motion.APPROACHING
         and p.closing is not None
         and p.closing.low_s < pass_time_s
     ):
-        where = "towards you" if oncoming or p.ahead else "from behind"
-        return f"{_who(p)} is coming {where} and reaches you in {p.closing.text}"
+        where = "towards me" if oncoming or p.ahead else "from behind"
+        return f"{_who(p)} is coming {where} and reaches me in {p.closing.text}"
     return None
 
 
