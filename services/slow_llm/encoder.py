@@ -593,8 +593,10 @@ def _participant_line(
             f"({p.room_left.value}) and {_free(p.free_right_m)} on its right "
             f"({p.room_right.value})"
         )
-    if p.still:
+    if p.still and p.kind is ActorKind.STATIC:
         parts.append("standing still")
+    elif p.still:
+        parts.append(f"standing still, facing {p.heading.value}")
     else:
         motion = p.motion.value
         if p.closing is not None:
