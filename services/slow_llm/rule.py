@@ -202,10 +202,17 @@ class _Reasoner:
             return f"{h.label} is an uncertain detection"
         return None
 
-    def _pass_plan(self) -> tuple[float, float]:
+    def _pass_plan(self) -> tuple[float, float] | _Check:
+        """(length, duration) of a manoeuvre round the holder through another
+        lane, or why there can be none."""
+        why = self._static_obstruction()
+        if why is not None:
+            return _Check(False, why)
         h = self.holder
         assert h is not None
         length = h.distance.upper_m + self.scene.blockage_length_m + RETURN_MARGIN_M
+        if _junction_in_the_way(self.scene, length):
+            return _Check(False, "the manoeuvre would run into the junction ahead")
         return length, _pass_time_s(length)
 
     def _check_hold(self) -> _Check:
@@ -319,12 +326,10 @@ class _Reasoner:
         facts = s.left if side == "left" else s.right
         if facts is None or not facts.same_direction:
             return _Check(False, f"there is no lane of my direction on my {side}")
-        why = self._static_obstruction()
-        if why is not None:
-            return _Check(False, why)
-        length, time_s = self._pass_plan()
-        if _junction_in_the_way(s, length):
-            return _Check(False, "the manoeuvre would run into the junction ahead")
+        plan = self._pass_plan()
+        if isinstance(plan, _Check):
+            return plan
+        length, time_s = plan
         check = _clear(s, 1 if side == "left" else -1, length, time_s, oncoming=False)
         if not check.feasible:
             return check
@@ -340,12 +345,10 @@ class _Reasoner:
         s = self.scene
         if s.left is None or s.left.same_direction:
             return _Check(False, "there is no oncoming lane on my left to borrow")
-        why = self._static_obstruction()
-        if why is not None:
-            return _Check(False, why)
-        length, time_s = self._pass_plan()
-        if _junction_in_the_way(s, length):
-            return _Check(False, "the pass would run through the junction ahead")
+        plan = self._pass_plan()
+        if isinstance(plan, _Check):
+            return plan
+        length, time_s = plan
         check = _clear(s, 1, length, time_s, oncoming=True)
         if not check.feasible:
             return _Check(
