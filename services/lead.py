@@ -24,10 +24,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.arbiter.main",
         "turn plans into controls; hand over to the LLM workers when stuck",
     ),
+    "worker": (
+        "services.slow_llm.main",
+        "run an LLM worker of the slow system (rule-based or OpenAI-compatible)",
+    ),
     "eval": (
         "services.eval.main",
         "drive every route of a file and score it like Leaderboard 1.0",
     ),
+    "record": (
+        "services.viz.record_main",
+        "write a running stack's run to an MCAP file",
+    ),
+    "view": ("services.viz.view_main", "serve a running stack live to Foxglove"),
     "bench": (
         "services.eval.bench",
         "print this machine's performance figures as JSON",
