@@ -237,20 +237,40 @@ class RouteProgress:
         self.segment = 0
 
     def update(self, route_xy: np.ndarray, x: float, y: float) -> tuple[int, float]:
-        """(segment index, fraction along it) of the car's projection."""
+        """(segment index, fraction along it) of the car's projection.
+
+        The search looks a few segments around the last one (a route may
+        pass the same place twice) and falls back to the whole plan when
+        the car is far from all of those or beyond them.
+        """
         pts = np.asarray(route_xy, dtype=np.float64).reshape(-1, 2)
         if len(pts) < 2:
             return 0, 0.0
-        lo = max(self.segment - 1, 0)
-        hi = min(self.segment + 6, len(pts) - 1)
-        a, b = pts[lo:hi], pts[lo + 1 : hi + 1]
-        ab = b - a
-        denom = np.maximum((ab * ab).sum(axis=1), 1e-9)
-        t = np.clip(((np.array([x, y]) - a) * ab).sum(axis=1) / denom, 0.0, 1.0)
-        d = np.hypot(*(a + t[:, None] * ab - (x, y)).T)
-        k = int(np.argmin(d))
-        self.segment = lo + k
-        return self.segment, float(t[k])
+        lo = max(min(self.segment, len(pts) - 2) - 1, 0)
+        hi = min(lo + 8, len(pts) - 1)
+        k, t, d = _nearest_segment(pts, lo, hi, x, y)
+        beyond = k == hi - 1 and t >= 1.0 and hi < len(pts) - 1
+        if d > LOST_M or beyond:
+            k, t, _ = _nearest_segment(pts, 0, len(pts) - 1, x, y)
+        self.segment = k
+        return k, t
+
+
+LOST_M = 25.0
+"""Farther than this from the segments near the last one, the whole route
+plan is searched."""
+
+
+def _nearest_segment(
+    pts: np.ndarray, lo: int, hi: int, x: float, y: float
+) -> tuple[int, float, float]:
+    a, b = pts[lo:hi], pts[lo + 1 : hi + 1]
+    ab = b - a
+    denom = np.maximum((ab * ab).sum(axis=1), 1e-9)
+    t = np.clip(((np.array([x, y]) - a) * ab).sum(axis=1) / denom, 0.0, 1.0)
+    d = np.hypot(*(a + t[:, None] * ab - (x, y)).T)
+    k = int(np.argmin(d))
+    return lo + k, float(t[k]), float(d[k])
 
 
 def next_command(

@@ -154,6 +154,7 @@ class ArbiterService:
         self.slow_reason = ""
         self.last_tick = -1
         self._last_t = 0.0
+        self._route_at: tuple[int, float] = (0, 0.0)
         self._asked_holder: tuple[tuple[float, float] | None, float] = (None, 0.0)
         self._towns: dict[tuple[str, int], Town] = {}
         self.counters = {
@@ -210,6 +211,8 @@ class ArbiterService:
         self._last_t = t
         self.counters["ticks"] += 1
         pose = self.pose.update(frame)
+        route_xy = np.asarray(frame.route_xy_m)
+        self._route_at = self.progress.update(route_xy, pose[0], pose[1])
         age = MAX_AGE_S if plan is None else max(t - plan.sim_time_s, 0.0)
         fast = self.fast.step(plan, frame.speed_mps, t) if plan is not None else None
         held = self.handoff.mode is Mode.PROTECTIVE_STOP
@@ -502,9 +505,7 @@ class ArbiterService:
         holder_row = fast.holder_row if fast is not None else -1
         speeds = route.holder_speeds
         holder_static = len(speeds) >= 10 and max(speeds) < 0.5
-        segment, fraction = self.progress.update(
-            np.asarray(frame.route_xy_m), pose[0], pose[1]
-        )
+        segment, fraction = self._route_at
         query = build_query(
             request_id=f"{self.bus.run}-{frame.route_id}-{frame.tick}",
             run=self.bus.run,

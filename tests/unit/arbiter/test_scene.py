@@ -170,3 +170,12 @@ def test_query_for_a_car_held_behind_a_broken_down_car() -> None:
         Decision.PROCEED,
         Decision.CREEP,
     }
+
+
+def test_route_progress_finds_the_car_after_a_long_gap() -> None:
+    route = np.column_stack((np.arange(0.0, 400.0, 40.0), np.zeros(10)))
+    progress = RouteProgress()
+    seg, frac = progress.update(route, 330.0, 1.0)  # first look, far along
+    assert seg == 8 and frac == pytest.approx(0.25)
+    _, distance = next_command(route, np.full(10, 4), seg, frac)
+    assert distance == pytest.approx(30.0)
