@@ -202,10 +202,16 @@ def start_stack(
     *,
     arbiter: list[str],
     workers: dict[str, float] | None = None,
+    rule_workers: tuple[str, ...] = (),
 ) -> dict[str, Child]:
-    """sim, stand-in planner, arbiter (and scripted workers) as processes."""
+    """sim, stand-in planner, arbiter and workers as processes: scripted
+    ones (id -> answer delay) and ``lead worker --backend rule`` ones."""
     common = ["--connect", endpoint, "--run", run]
     started = {}
+    for worker_id in rule_workers:
+        started[worker_id] = group.start_lead(
+            worker_id, "worker", "--id", worker_id, "--backend", "rule", *common
+        )
     for worker_id, delay in (workers or {}).items():
         started[worker_id] = group.start(
             worker_id,
@@ -232,7 +238,11 @@ def start_stack(
         "arbiter", "arbiter", *arbiter, *common, "--set", "plan_wait_s=5"
     )
     for name, child in started.items():
-        marker = f"worker {name} ready" if name in (workers or {}) else f"{name} ready"
+        marker = f"{name} ready"
+        if name in (workers or {}):
+            marker = f"worker {name} ready"
+        elif name in rule_workers:
+            marker = "worker ready"
         group.wait_ready(child, marker, timeout_s=120.0)
     return started
 

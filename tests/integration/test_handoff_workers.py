@@ -1,13 +1,17 @@
-"""The full LeAD stack as processes over real Zenoh: a broken-down car holds
-the car, the arbiter asks one of two LLM workers, that worker is killed
-mid-query, and the decision still comes, from the other, within the
-deadline; the car passes and the route finishes.
+"""The full LeAD stack as processes over real Zenoh.
 
-The planner and the workers are the stand-ins of
-``tests/integration/arbiter_stack.py`` (plans derived from truth, a
-scripted backend that answers after a set delay), because ``lead planner``
-and ``lead worker`` are not in this tree yet; the arbiter and the world
-service are the real ones.
+- A broken-down car holds the car, the arbiter asks one of two LLM workers,
+  that worker is killed mid-query, and the decision still comes, from the
+  other, within the deadline; the car passes and the route finishes. The
+  workers here are the scripted ones of ``tests/integration/arbiter_stack.py``,
+  which take a set time to answer, so that one can be killed while it holds
+  the query.
+- With ``lead worker --backend rule`` processes, a pedestrian standing at
+  the kerb is passed.
+
+The planner is the stand-in of ``tests/integration/arbiter_stack.py`` (plans
+derived from truth) until ``lead planner`` is in this tree; the arbiter, the
+world service and ``lead worker`` are the real ones.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from services.arbiter.config import WorkerClientConfig
 from services.common.procs import ProcessGroup
 from services.sim.routes_file import load_routes
 from tests.conftest import zenoh_peer
-from tests.integration.arbiter_stack import admin, start_stack
+from tests.integration.arbiter_stack import admin, drive, start_stack
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -93,3 +97,29 @@ def test_worker_killed_mid_query_the_other_answers_and_the_run_finishes(
     assert first["query"]["holder_index"] >= 0
     assert lead["slow_waits"] >= 1  # the sim waited for it, declared
     assert lead["mode_time_s"].get("slow_exec", 0.0) > 0.0
+
+
+def test_lead_stack_with_rule_workers_passes_a_pedestrian_at_the_kerb(
+    router_endpoint: str, group: ProcessGroup
+) -> None:
+    """The fast system stops for a pedestrian standing at the kerb; the
+    rule-based workers (``lead worker --backend rule``) see that it is not
+    in the way, and the slow controller drives on."""
+    board = ROUTES.parent / "leaderboard_v1.yaml"
+    route = next(r for r in load_routes(board).routes if r.id == "town07-r1")
+    run = "itrule"
+    start_stack(group, router_endpoint, run, arbiter=[], rule_workers=("r0", "r1"))
+    bus = zenoh_peer(router_endpoint, run)
+    try:
+        record = drive(bus, route, 400.0)
+    finally:
+        bus.close()
+    assert record.status == "Completed", record.status
+    decisions = record.lead["decisions"]
+    assert decisions, "the slow system was never asked"
+    acted = [d for d in decisions if d["decision"] != Decision.HOLD.value]
+    assert acted and all(d["backend"] == "rule" for d in decisions)
+    assert "completed" in acted[0]["outcome"]
+    assert acted[0]["worker_id"] in ("r0", "r1")
+    assert acted[0]["reasoning"]["perception"]
+    assert acted[0]["prompt"] or acted[0]["scene_text"]
