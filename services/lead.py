@@ -24,6 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.eval.main",
         "drive every route of a file and score it like Leaderboard 1.0",
     ),
+    "ablation": (
+        "services.eval.ablation",
+        "the paper's ablation: AD and LeAD on the same routes and seeds",
+    ),
     "bench": (
         "services.eval.bench",
         "print this machine's performance figures as JSON",
