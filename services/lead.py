@@ -32,6 +32,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.eval.main",
         "drive every route of a file and score it like Leaderboard 1.0",
     ),
+    "ablation": (
+        "services.eval.ablation",
+        "the paper's ablation: AD and LeAD on the same routes and seeds",
+    ),
     "record": (
         "services.viz.record_main",
         "write a running stack's run to an MCAP file",
