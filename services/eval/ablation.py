@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -31,7 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.sim.scoring import STATUS_BLOCKED, STATUS_TIMED_OUT, sample_std
+from services.sim.scoring import STATUS_BLOCKED, STATUS_TIMED_OUT
 
 __all__ = [
     "AGENTS",
@@ -65,8 +66,8 @@ class Stat:
         if not kept:
             return Stat(None, None, 0)
         mean = math.fsum(kept) / len(kept)
-        std = sample_std(kept) if len(kept) > 1 else None
-        return Stat(mean, None if std is None or math.isnan(std) else std, len(kept))
+        std = statistics.stdev(kept) if len(kept) > 1 else None
+        return Stat(mean, std, len(kept))
 
     def text(self, digits: int = 1) -> str:
         if self.mean is None:

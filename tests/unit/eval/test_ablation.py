@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import statistics
 from pathlib import Path
 
 import pytest
@@ -13,7 +14,7 @@ from services.eval.ablation import (
     relative_change_pct,
     summarise,
 )
-from services.sim.scoring import STATUS_BLOCKED, STATUS_COMPLETED, sample_std
+from services.sim.scoring import STATUS_BLOCKED, STATUS_COMPLETED
 
 
 def record(
@@ -70,7 +71,7 @@ def test_per_route_means_and_stds_come_from_the_seed_records() -> None:
     s = summarise(runs(), ["a", "b"])
     a_ad = s["routes"]["a"]["ad"]
     assert a_ad.rc.mean == pytest.approx(45.0)
-    assert a_ad.rc.std == pytest.approx(sample_std([50.0, 40.0]))
+    assert a_ad.rc.std == pytest.approx(statistics.stdev([50.0, 40.0]))
     assert a_ad.blocked.mean == 1.0
     # time per driven km: 250 s over 0.5 km and 240 s over 0.4 km
     assert a_ad.time_per_km_s.mean == pytest.approx((500.0 + 600.0) / 2)
