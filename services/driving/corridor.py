@@ -11,11 +11,23 @@ expert driver both use it.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SAMPLE_Q_M", "Footprints", "PathHits", "footprints", "path_hits"]
+from services.driving.lane_table import LaneTable
+
+__all__ = [
+    "PREDICTION_HORIZONS_S",
+    "SAMPLE_Q_M",
+    "Footprints",
+    "PathHits",
+    "footprints",
+    "path_hits",
+    "predict_along_lanes",
+    "predict_straight",
+]
 
 SAMPLE_Q_M = np.array(
     [
@@ -45,6 +57,8 @@ SAMPLE_Q_M = np.array(
 
 PREDICTION_TOLERANCE_S = 0.8
 """How close in time a predicted footprint and a driver's arrival must be."""
+PREDICTION_HORIZONS_S = (1.0, 2.0)
+"""How far ahead moving actors' footprints are predicted [s]."""
 
 
 @dataclass
@@ -58,6 +72,11 @@ class Footprints:
     """(C, 2) velocity of the owner, per circle."""
     time_s: np.ndarray | None = None
     """(C,) how far ahead a circle is predicted (0: where the owner is now)."""
+
+    @staticmethod
+    def empty() -> Footprints:
+        z = np.zeros((0, 2))
+        return Footprints(z, np.zeros(0), np.zeros(0, dtype=np.int64), z, np.zeros(0))
 
     @staticmethod
     def join(*parts: Footprints) -> Footprints:
@@ -81,12 +100,15 @@ def footprints(
     speed: np.ndarray,
     length: np.ndarray,
     width: np.ndarray,
+    time_s: np.ndarray | None = None,
 ) -> Footprints:
-    """Cover each oriented box with circles of radius ``width / 2`` (ends flush)."""
+    """Cover each oriented box with circles of radius ``width / 2`` (ends flush).
+
+    ``time_s`` (one per box) marks predicted boxes: how far ahead they are.
+    """
     n = len(x)
     if n == 0:
-        z = np.zeros((0, 2))
-        return Footprints(z, np.zeros(0), np.zeros(0, dtype=np.int64), z)
+        return Footprints.empty()
     per = np.maximum(1, np.ceil(length / np.maximum(width, 0.1)).astype(int))
     total = int(per.sum())
     owner_idx = np.repeat(np.arange(n), per)
@@ -98,7 +120,82 @@ def footprints(
     centres = np.column_stack((x[owner_idx] + along * c, y[owner_idx] + along * s))
     radii = np.maximum(width, 0.3)[owner_idx] / 2
     vel = np.column_stack((speed * np.cos(yaw), speed * np.sin(yaw)))[owner_idx]
-    return Footprints(centres, radii, ids[owner_idx], vel)
+    times = None if time_s is None else np.asarray(time_s, dtype=np.float64)[owner_idx]
+    return Footprints(centres, radii, ids[owner_idx], vel, times)
+
+
+def predict_along_lanes(
+    table: LaneTable,
+    ids: np.ndarray,
+    lane: np.ndarray,
+    s: np.ndarray,
+    path: np.ndarray,
+    speed: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    horizons_s: Sequence[float] = PREDICTION_HORIZONS_S,
+) -> Footprints:
+    """Footprints of vehicles driving on at their speed along their lanes.
+
+    ``path`` (n, D) holds each vehicle's upcoming lanes (-1 pads); a vehicle
+    ``horizon`` seconds ahead stands ``speed * horizon`` further along them,
+    heading along its lane there.
+    """
+    n = len(ids)
+    if n == 0:
+        return Footprints.empty()
+    h = np.asarray(horizons_s, dtype=np.float64)
+    on, s_on = table.along(lane, s, path, speed[:, None] * h[None, :])  # (n, H)
+    p, yaw = table.pose(on.reshape(-1), s_on.reshape(-1))
+
+    def rep(a: np.ndarray) -> np.ndarray:  # row-major (vehicle, horizon)
+        return np.repeat(a, len(h))
+
+    return footprints(
+        rep(ids),
+        p[:, 0],
+        p[:, 1],
+        yaw,
+        rep(speed),
+        rep(length),
+        rep(width),
+        time_s=np.tile(h, n),
+    )
+
+
+def predict_straight(
+    ids: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    yaw: np.ndarray,
+    speed: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    horizons_s: Sequence[float] = PREDICTION_HORIZONS_S,
+) -> Footprints:
+    """Footprints of actors off the lane graph (walkers, cyclists) moving on
+    in a straight line at their speed."""
+    n = len(ids)
+    if n == 0:
+        return Footprints.empty()
+    h = np.asarray(horizons_s, dtype=np.float64)
+    dist = speed[:, None] * h[None, :]
+    px = (x[:, None] + np.cos(yaw)[:, None] * dist).reshape(-1)
+    py = (y[:, None] + np.sin(yaw)[:, None] * dist).reshape(-1)
+
+    def rep(a: np.ndarray) -> np.ndarray:
+        return np.repeat(a, len(h))
+
+    return footprints(
+        rep(ids),
+        px,
+        py,
+        rep(yaw),
+        rep(speed),
+        rep(length),
+        rep(width),
+        time_s=np.tile(h, n),
+    )
 
 
 @dataclass

@@ -2,15 +2,18 @@
 
 - Kinematic bicycle (``research/sim.md`` §1, §4): rear-axle reference,
   ``x' = v cos(yaw)``, ``y' = v sin(yaw)``, ``yaw' = v tan(delta) / L``.
-- IDM (Treiber et al.) with the highway-env constants: comfortable
-  acceleration 3 m/s^2, comfortable braking 5 m/s^2, delta 4, time headway
-  1.5 s, jam distance measured bumper to bumper.
+- IDM (Treiber et al.) with named parameters (:class:`IDMParams`; the
+  highway-env values are acceleration 3 m/s^2, comfortable braking 5 m/s^2,
+  delta 4, time headway 1.5 s), jam distance measured bumper to bumper.
 - Pure pursuit steering on a look-ahead point.
+- The look-ahead speed cap: the fastest speed from which every slower
+  stretch ahead (a curve, a lower limit) can still be reached braking gently.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,11 +24,15 @@ __all__ = [
     "EGO_WHEELBASE_M",
     "EGO_WIDTH_M",
     "EgoParams",
+    "IDMParams",
     "bicycle_step",
     "idm_accel",
+    "look_ahead_speed",
     "pure_pursuit_steer",
     "time_to_cover",
 ]
+
+FloatOrArray = float | np.ndarray
 
 EGO_LENGTH_M = 4.6
 """Ego footprint length [m] (a mid-size sedan)."""
@@ -35,8 +42,13 @@ EGO_WHEELBASE_M = 2.8
 """Ego wheelbase [m]."""
 
 IDM_DELTA = 4.0
-IDM_COMFORT_DECEL_MPS2 = 3.0
+"""Free-road acceleration exponent of IDM."""
 IDM_MAX_DECEL_MPS2 = 8.0
+"""Hardest braking IDM may ask for (about mu * g)."""
+LOOK_AHEAD_DECEL_MPS2 = 2.0
+"""Gentle deceleration assumed by :func:`look_ahead_speed`."""
+LOOK_AHEAD_LAG_M = 3.0
+"""Distance a cap ahead is treated as already reached (the car's half length)."""
 
 
 class EgoParams:
@@ -98,21 +110,43 @@ def pure_pursuit_steer(
     return np.clip(steer, -max_steer, max_steer)
 
 
+@dataclass(frozen=True)
+class IDMParams:
+    """Car-following parameters of IDM; each a scalar or one value per driver."""
+
+    accel_mps2: FloatOrArray
+    """Maximum acceleration ``a``."""
+    comfort_decel_mps2: FloatOrArray
+    """Comfortable deceleration ``b``."""
+    headway_s: FloatOrArray
+    """Desired time headway ``T``."""
+    jam_m: FloatOrArray
+    """Bumper gap kept at a standstill ``s0``."""
+
+    def with_jam(self, jam_m: FloatOrArray) -> IDMParams:
+        """The same driver keeping another standstill gap (a stop line, say)."""
+        return IDMParams(
+            self.accel_mps2, self.comfort_decel_mps2, self.headway_s, jam_m
+        )
+
+
 def idm_accel(
     v: np.ndarray,
     v0: np.ndarray,
     gap: np.ndarray,
     dv: np.ndarray,
-    a_max: np.ndarray | float,
-    b_comf: np.ndarray | float,
-    headway_s: np.ndarray | float,
-    jam_m: np.ndarray | float,
+    params: IDMParams,
 ) -> np.ndarray:
-    """IDM acceleration; ``gap`` bumper to bumper (inf: free), ``dv = v - v_leader``."""
+    """IDM acceleration; ``gap`` bumper to bumper (inf: free), ``dv = v - v_leader``.
+
+    Clipped to ``[-IDM_MAX_DECEL_MPS2, a]``: no driver brakes harder than
+    its tyres allow.
+    """
+    a_max, b_comf = params.accel_mps2, params.comfort_decel_mps2
     v0 = np.maximum(v0, 0.01)
     free = 1.0 - np.power(np.clip(v / v0, 0.0, 10.0), IDM_DELTA)
-    s_star = jam_m + np.maximum(
-        0.0, v * headway_s + v * dv / (2.0 * np.sqrt(a_max * b_comf))
+    s_star = params.jam_m + np.maximum(
+        0.0, v * params.headway_s + v * dv / (2.0 * np.sqrt(a_max * b_comf))
     )
     with np.errstate(divide="ignore", invalid="ignore"):
         interaction = np.where(
@@ -120,6 +154,23 @@ def idm_accel(
         )
     acc = a_max * (free - interaction)
     return np.clip(acc, -IDM_MAX_DECEL_MPS2, a_max)
+
+
+def look_ahead_speed(
+    caps_mps: np.ndarray,
+    q_m: np.ndarray,
+    cap_now_mps: np.ndarray | float,
+    decel_mps2: float = LOOK_AHEAD_DECEL_MPS2,
+    lag_m: float = LOOK_AHEAD_LAG_M,
+) -> np.ndarray:
+    """Desired speed under the speed caps ahead.
+
+    ``caps_mps`` (..., K) are the caps at distances ``q_m`` (K,) ahead; a
+    cap ``q`` metres ahead allows ``sqrt(cap^2 + 2 decel (q - lag))`` now,
+    so a driver slows gently into a curve rather than in it.
+    """
+    reach = np.sqrt(caps_mps**2 + 2.0 * decel_mps2 * np.maximum(q_m - lag_m, 0.0))
+    return np.minimum(reach.min(axis=-1), cap_now_mps)
 
 
 def time_to_cover(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from schemas.sim import TurnKind
 from services.driving.road import Town
 
 __all__ = ["LaneTable"]
@@ -43,6 +44,8 @@ class LaneTable:
             [min(lane.speed_limit_mps, lane.curve_speed_mps) for lane in town.lanes]
         )
         self.is_connector = np.array([lane.is_connector for lane in town.lanes])
+        self.turn_left = np.array([lane.turn is TurnKind.LEFT for lane in town.lanes])
+        """Whether each lane is a left-turn connector."""
         self.stop_s = np.array(
             [
                 lane.stop_s_m if lane.stop_s_m is not None else lane.length
@@ -79,6 +82,31 @@ class LaneTable:
         i, frac = self._segment(lane, s)
         p = self.points[i] + frac[..., None] * (self.points[i + 1] - self.points[i])
         return p, self.seg_heading[i]
+
+    def along(
+        self, lane: np.ndarray, s: np.ndarray, path: np.ndarray, dist: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Lane and arc length ``dist`` (n, K) ahead of (``lane``, ``s``) (n,)
+        along each driver's upcoming lanes ``path`` (n, D; -1 pads the end).
+
+        Beyond the last known lane the position stays at its end.
+        """
+        lane = np.asarray(lane, dtype=np.int64)
+        s = np.asarray(s, dtype=np.float64)
+        seq = np.column_stack((lane, path))  # (n, 1+D)
+        valid = seq >= 0
+        lens = np.where(valid, self.length[np.maximum(seq, 0)], 0.0)
+        lens[:, 0] -= s
+        lens = np.maximum(lens, 0.0)
+        cum = np.cumsum(lens, axis=1)  # end of each lane, relative to now
+        last_valid = valid.sum(axis=1) - 1
+        seg = (dist[:, :, None] >= cum[:, None, :]).sum(axis=2)
+        seg = np.minimum(seg, last_valid[:, None])
+        rows = np.arange(len(lane))[:, None]
+        start = np.where(seg > 0, cum[rows, np.maximum(seg - 1, 0)], 0.0)
+        s_on = dist - start + np.where(seg == 0, s[:, None], 0.0)
+        on = seq[rows, seg]
+        return on, np.minimum(s_on, self.length[on])
 
     def pose_offset(
         self, lane: np.ndarray, s: np.ndarray, offset: np.ndarray

@@ -27,21 +27,40 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from schemas.common import EGO_ID, ActorFlag
 from schemas.sim import ActorKind, SignalState, TurnKind, WorldTruth
 from services.driving.control import pedals_for_accel
-from services.driving.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
+from services.driving.corridor import (
+    SAMPLE_Q_M,
+    Footprints,
+    footprints,
+    path_hits,
+    predict_along_lanes,
+    predict_straight,
+)
 from services.driving.geometry import cumulative_length
 from services.driving.kinematics import (
     EGO_WHEELBASE_M,
     EgoParams,
+    IDMParams,
     idm_accel,
+    look_ahead_speed,
     pure_pursuit_steer,
-    time_to_cover,
 )
 from services.driving.lane_table import LaneTable
+from services.driving.right_of_way import (
+    Occupancy,
+    Occupant,
+    RightOfWayConfig,
+    add_occupant,
+    may_enter,
+    must_stop_for_signal,
+    signal_time_left_s,
+    stop_sign_pending,
+    stopped_at_line,
+)
 from services.driving.road import Town
 from services.driving.route import dense_path, pieces_from_lanes
-from services.sim.world.traffic import FLAG_GRANTED, FLAG_STATIC
 from services.sim.world.world import Control
 
 __all__ = ["Expert", "ExpertConfig", "ExpertDebug"]
@@ -62,8 +81,11 @@ class ExpertConfig:
     comfort_decel_mps2: float = 3.5
     corridor_margin_m: float = 0.35
     """Added to its half width when sweeping its path [m]."""
-    stop_wait_s: float = 1.2
-    """Time stood at a stop line before going."""
+    right_of_way: RightOfWayConfig = field(
+        default_factory=lambda: RightOfWayConfig(stop_wait_s=1.2)
+    )
+    """The junction rule NPCs follow too; the expert stands a little longer
+    at stop signs."""
     pass_speed_mps: float = 5.0
     """Speed while passing a blocker."""
     pass_gap_s: float = 4.0
@@ -71,6 +93,12 @@ class ExpertConfig:
     kerb_speed_mps: float = 6.0
     """Speed cap with a pedestrian within 3.5 m of the path."""
     max_speed_mps: float = 20.0
+
+    def idm(self, jam_m: float) -> IDMParams:
+        """Its car following, keeping ``jam_m`` at a standstill."""
+        return IDMParams(
+            self.comfort_accel_mps2, self.comfort_decel_mps2, self.headway_s, jam_m
+        )
 
 
 @dataclass
@@ -82,6 +110,8 @@ class ExpertDebug:
     reason: str = ""
     blocker: int = -1
     passing: bool = False
+    detail: str = ""
+    """What the junction rule said when it held the expert back."""
 
 
 @dataclass
@@ -101,6 +131,7 @@ class Expert:
         self.table = LaneTable(town)
         self.route_key: tuple[str, tuple[int, ...]] | None = None
         self.debug = ExpertDebug()
+        self._gate_detail = ""
 
     # -- route ---------------------------------------------------------------
     def _reset(self, truth: WorldTruth) -> None:
@@ -118,6 +149,10 @@ class Expert:
         self.idx = 0
         self.pass_plan: _Pass | None = None
         self.stopped_at: dict[int, float] = {}
+        """When the ego stopped at the stop line of the approach it is on."""
+        self._approach = -1
+        self.arrivals: dict[int, tuple[int, float]] = {}
+        """Actor id -> (lane, time) it stopped at that lane's stop sign."""
         self.route_key = (truth.route_id, tuple(lanes))
 
     def _locate(self, x: float, y: float) -> None:
@@ -152,14 +187,15 @@ class Expert:
         feet = self._footprints(truth)
         ids = np.asarray(truth.actor_ids)
         flags = np.asarray(truth.actor_flags)
-        static_ids = set(ids[(flags & FLAG_STATIC) != 0].tolist())
+        static_ids = set(ids[(flags & ActorFlag.STATIC) != 0].tolist())
+        self._track_stop_arrivals(truth)
         ignore = None
         if self.pass_plan is not None and self.pass_plan.obstacle_ids:
             ignore = np.isin(feet.owner, list(self.pass_plan.obstacle_ids))[None, :]
         hits = path_hits(
             np.array([[ego.x_m, ego.y_m]]),
             np.array([ego.yaw_rad]),
-            np.array([1]),
+            np.array([EGO_ID]),
             samples[None],
             sample_h[None],
             np.array([ego.width_m / 2 + self.cfg.corridor_margin_m]),
@@ -203,8 +239,7 @@ class Expert:
         )
         if self.pass_plan is not None:
             caps = np.minimum(caps, self.cfg.pass_speed_mps)
-        reach = np.sqrt(caps**2 + 2.0 * 2.0 * np.maximum(q - 3.0, 0.0))
-        v0 = float(min(reach.min(), caps[0]))
+        v0 = float(look_ahead_speed(caps, q, caps[0]))
         if self._pedestrian_near(truth, samples):
             v0 = min(v0, self.cfg.kerb_speed_mps)
         # junction gate and signals
@@ -219,14 +254,11 @@ class Expert:
                 np.array([v0]),
                 np.array([gap]),
                 np.array([v - lead_v]),
-                self.cfg.comfort_accel_mps2,
-                self.cfg.comfort_decel_mps2,
-                self.cfg.headway_s,
-                jam,
+                self.cfg.idm(jam),
             )[0]
         )
-        if gap < 0.5 and v < 0.5:
-            acc = min(acc, -2.0)
+        if (gap < 0.5 and v < 0.5) or reason == "stop sign wait":
+            acc = min(acc, -2.0)  # stand still (at a stop sign: for the whole wait)
         # lateral: pure pursuit on the (offset) path
         ld = float(np.clip(3.0 + 0.45 * v, 4.0, 11.0))
         target, _, _ = self._path_points(np.array([ld]))
@@ -241,7 +273,9 @@ class Expert:
             )[0]
         )
         steer = float(np.clip(delta / EgoParams.max_steer_rad, -1.0, 1.0))
-        self.debug = ExpertDebug(v0, acc, reason, blocker, self.pass_plan is not None)
+        self.debug = ExpertDebug(
+            v0, acc, reason, blocker, self.pass_plan is not None, self._gate_detail
+        )
         return self._actuate(acc, v, steer)
 
     @staticmethod
@@ -251,6 +285,8 @@ class Expert:
 
     # -- perception from truth -------------------------------------------------
     def _footprints(self, truth: WorldTruth) -> Footprints:
+        """Every actor now, and moving ones where they will shortly be: along
+        their lanes, or straight on off the lane graph."""
         st = np.asarray(truth.actor_states, dtype=np.float64)
         ids = np.asarray(truth.actor_ids, dtype=np.int64)
         now = footprints(
@@ -258,52 +294,29 @@ class Expert:
         )
         lanes = np.asarray(truth.actor_lanes, dtype=np.int64)
         moving = (st[:, 3] > 0.5) if len(st) else np.zeros(0, bool)
-        on_lane = moving & (lanes >= 0)
-        off_lane = moving & (lanes < 0)
-        parts = [now]
-        s0 = np.asarray(truth.actor_lane_s, dtype=np.float64)
+        on = moving & (lanes >= 0)
+        off = moving & (lanes < 0)
         nxt = np.asarray(truth.actor_next_lanes, dtype=np.int64)
-        for horizon in (1.0, 2.0):
-            if on_lane.any():
-                lane = lanes[on_lane]
-                s = s0[on_lane] + st[on_lane, 3] * horizon
-                length = self.table.length[lane]
-                over = (s > length) & (nxt[on_lane] >= 0)
-                lane = np.where(over, nxt[on_lane], lane)
-                s = np.where(over, s - length, s)
-                p, h = self.table.pose(np.maximum(lane, 0), s)
-                f = footprints(
-                    ids[on_lane],
-                    p[:, 0],
-                    p[:, 1],
-                    h,
-                    st[on_lane, 3],
-                    st[on_lane, 4],
-                    st[on_lane, 5],
-                )
-                f.time_s = np.full(len(f.radii), horizon)
-                parts.append(f)
-            if off_lane.any():
-                x = (
-                    st[off_lane, 0]
-                    + np.cos(st[off_lane, 2]) * st[off_lane, 3] * horizon
-                )
-                y = (
-                    st[off_lane, 1]
-                    + np.sin(st[off_lane, 2]) * st[off_lane, 3] * horizon
-                )
-                f = footprints(
-                    ids[off_lane],
-                    x,
-                    y,
-                    st[off_lane, 2],
-                    st[off_lane, 3],
-                    st[off_lane, 4],
-                    st[off_lane, 5],
-                )
-                f.time_s = np.full(len(f.radii), horizon)
-                parts.append(f)
-        return Footprints.join(*parts)
+        along = predict_along_lanes(
+            self.table,
+            ids[on],
+            lanes[on],
+            np.asarray(truth.actor_lane_s, dtype=np.float64)[on],
+            nxt[on][:, None],
+            st[on, 3],
+            st[on, 4],
+            st[on, 5],
+        )
+        straight = predict_straight(
+            ids[off],
+            st[off, 0],
+            st[off, 1],
+            st[off, 2],
+            st[off, 3],
+            st[off, 4],
+            st[off, 5],
+        )
+        return Footprints.join(now, along, straight)
 
     def _pedestrian_near(self, truth: WorldTruth, samples: np.ndarray) -> bool:
         kinds = np.asarray(truth.actor_kinds)
@@ -339,122 +352,127 @@ class Expert:
         entry = self.path_s[j] - (a.length - stop_s)
         return approach, conn, float(entry - self.path_s[i])
 
+    def _track_stop_arrivals(self, truth: WorldTruth) -> None:
+        """Note when each vehicle stops at a stop sign (all-way stop order),
+        by the same test the world applies to NPCs."""
+        lanes = np.asarray(truth.actor_lanes, dtype=np.int64)
+        ids = np.asarray(truth.actor_ids)
+        on_stop = np.flatnonzero(
+            (lanes >= 0) & self.table.has_stop_sign[np.maximum(lanes, 0)]
+        )
+        kept: dict[int, tuple[int, float]] = {}
+        if len(on_stop):
+            st = np.asarray(truth.actor_states)[on_stop]
+            lane = lanes[on_stop]
+            dist = (
+                self.table.stop_s[lane]
+                - np.asarray(truth.actor_lane_s)[on_stop]
+                - st[:, 4] / 2
+            )
+            stopped = stopped_at_line(st[:, 3], dist)
+            for k, aid in enumerate(ids[on_stop].tolist()):
+                before = self.arrivals.get(aid)
+                if before is not None and before[0] == lane[k]:
+                    kept[aid] = before
+                elif stopped[k]:
+                    kept[aid] = (int(lane[k]), truth.sim_time_s)
+        self.arrivals = kept
+
+    def _occupancy(self, truth: WorldTruth) -> Occupancy:
+        """Vehicles on lanes, as the right-of-way rule sees them."""
+        lanes = np.asarray(truth.actor_lanes)
+        st = np.asarray(truth.actor_states)
+        s_all = np.asarray(truth.actor_lane_s)
+        nxt = np.asarray(truth.actor_next_lanes)
+        flags = np.asarray(truth.actor_flags)
+        ids = np.asarray(truth.actor_ids)
+        occ: Occupancy = {}
+        k = np.flatnonzero(lanes >= 0)
+        f = flags[k]
+        arrival = [self.arrivals.get(aid) for aid in ids[k].tolist()]
+        columns = zip(
+            ids[k].tolist(),
+            lanes[k].tolist(),
+            s_all[k].tolist(),
+            st[k, 3].tolist(),
+            st[k, 4].tolist(),
+            nxt[k].tolist(),
+            ((f & ActorFlag.GRANTED) != 0).tolist(),
+            ((f & ActorFlag.RUNS_RED) != 0).tolist(),
+            [math.nan if a is None else a[1] for a in arrival],
+            ((f & ActorFlag.STATIC) != 0).tolist(),
+            strict=True,
+        )
+        for c in columns:
+            add_occupant(occ, self.town, Occupant(*c))
+        return occ
+
     def _gate(self, truth: WorldTruth, t: float) -> tuple[float, str]:
         """Gap to a stop at the next junction entry (inf: go) and why."""
+        self._gate_detail = ""
         nxt = self._next_junction()
         if nxt is None:
             return math.inf, ""
         approach, conn, dist = nxt
+        if self._approach != approach:
+            self._approach, self.stopped_at = approach, {}
         ego = truth.ego
         front = dist - ego.length_m / 2
         v = ego.speed_mps
         if front > v * v / (2 * 2.0) + 15.0:
             return math.inf, ""
         town = self.town
+        rules = self.cfg.right_of_way
         group = town.signal_of_lane.get(approach)
         if group is not None:
             state = int(truth.signal_states[group])
-            if state == int(SignalState.RED) and front > -0.5:
-                return max(front, 0.0), "red light"
-            if state == int(SignalState.YELLOW) and front > -0.5:
-                # go when too late to stop; a left turner waiting at the line
-                # clears on a fresh yellow (oncoming traffic stops then)
-                g = town.signal_groups[group]
-                scheduled = int(g.state_at(t)) == state
-                left_yellow = (
-                    self.town.lanes[conn].turn is TurnKind.LEFT
-                    and front < 2.0
-                    and scheduled
-                    and g.time_to_change_s(t) > 2.5
+            if must_stop_for_signal(
+                state,
+                front,
+                v,
+                committed=False,
+                left_turn=town.lanes[conn].turn is TurnKind.LEFT,
+                time_left_s=signal_time_left_s(town.signal_groups[group], t, state),
+                cfg=rules,
+            ):
+                return max(front, 0.0), (
+                    "red light" if state == int(SignalState.RED) else "yellow light"
                 )
-                too_late = v >= 3.0 and front <= v * v / (2 * 6.0) + 0.5
-                if not (too_late or left_yellow):
-                    return max(front, 0.0), "yellow light"
         if approach in town.stop_of_lane:
-            stopped = self.stopped_at.get(approach)
-            if stopped is None:
-                if v < 0.05 and front < 3.5:
-                    self.stopped_at[approach] = t
-                if front > -1.0:
+            if approach not in self.stopped_at and stopped_at_line(v, front):
+                self.stopped_at[approach] = t
+            stopped = self.stopped_at.get(approach, math.nan)
+            if stop_sign_pending(True, stopped, t, rules):
+                if math.isnan(stopped) and front > -1.0:
                     return max(front, 0.0), "stop sign"
-            elif t - stopped < self.cfg.stop_wait_s:
-                return max(front, 0.0), "stop sign wait"
+                if not math.isnan(stopped):
+                    return max(front, 0.0), "stop sign wait"
         if front < -1.0:
             return math.inf, ""  # already committed into the junction
-        if not self._may_enter(truth, approach, conn, max(front, 0.0)):
+        lane = town.lanes[approach]
+        stop_s = lane.stop_s_m if lane.stop_s_m is not None else lane.length
+        me = Occupant(
+            EGO_ID,
+            approach,
+            stop_s - front - ego.length_m / 2,
+            v,
+            ego.length_m,
+            next_lane=conn,
+            stopped_at_s=self.stopped_at.get(approach, math.nan),
+        )
+        decision = may_enter(
+            town,
+            me,
+            conn,
+            max(front, 0.0),
+            np.asarray(truth.signal_states),
+            self._occupancy(truth),
+            rules,
+        )
+        if not decision.go:
+            self._gate_detail = decision.reason
             return max(front, 0.0), "yield"
         return math.inf, ""
-
-    def _may_enter(
-        self, truth: WorldTruth, approach: int, conn_id: int, front: float
-    ) -> bool:
-        town = self.town
-        conn = town.lanes[conn_id]
-        junction = town.junctions[conn.junction_id]
-        lanes = np.asarray(truth.actor_lanes)
-        s_all = np.asarray(truth.actor_lane_s)
-        st = np.asarray(truth.actor_states)
-        nxt = np.asarray(truth.actor_next_lanes)
-        flags = np.asarray(truth.actor_flags)
-        v = truth.ego.speed_mps
-        half = truth.ego.length_m / 2
-        v_conn = min(conn.curve_speed_mps, conn.speed_limit_mps) * 0.9
-        a = town.lanes[approach]
-        to_conn = front + (
-            a.length - (a.stop_s_m if a.stop_s_m is not None else a.length)
-        )
-        exit_lane = conn.successors[0]
-        on_exit = np.flatnonzero(lanes == exit_lane)
-        for k in on_exit:
-            if s_all[k] - st[k, 4] / 2 < truth.ego.length_m + 4.0 and st[k, 3] < 2.0:
-                return False
-        for k in np.flatnonzero(lanes == conn_id):
-            if st[k, 3] < 1.0:
-                return False
-        for conflict in junction.conflicts_of(conn_id):
-            other = conflict.other(conn_id)
-            a0, a1 = conflict.interval(conn_id)
-            b0, b1 = conflict.interval(other)
-            t_in = time_to_cover(to_conn + a0 - half - 1.0, v, v_conn)
-            t_out = time_to_cover(to_conn + a1 + half + 1.0, v, v_conn)
-            for k in np.flatnonzero(lanes == other):
-                length = st[k, 4]
-                if s_all[k] - length / 2 > b1 + 0.5:
-                    continue
-                if s_all[k] + length / 2 > b0 - 1.0:
-                    return False
-                v_other = min(
-                    town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps
-                )
-                eta = time_to_cover(
-                    b0 - s_all[k] - length / 2, float(st[k, 3]), v_other
-                )
-                if eta < t_out + 1.5:
-                    return False
-            preds = town.lanes[other].predecessors
-            for k in np.flatnonzero(np.isin(lanes, preds) & (nxt == other)):
-                pred = town.lanes[int(lanes[k])]
-                remaining = pred.length - s_all[k] - st[k, 4] / 2
-                v_other = min(
-                    town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps
-                )
-                t_other_in = time_to_cover(remaining + b0, float(st[k, 3]), v_other)
-                t_other_out = time_to_cover(
-                    remaining + b1 + st[k, 4], float(st[k, 3]), v_other
-                )
-                granted = bool(flags[k] & FLAG_GRANTED)
-                group = town.signal_of_lane.get(int(lanes[k]))
-                state = int(truth.signal_states[group]) if group is not None else -1
-                stopping = state == int(SignalState.RED) or (
-                    state == int(SignalState.YELLOW)
-                    and remaining > st[k, 3] ** 2 / (2 * 4.0) + 1.0
-                )
-                fast = st[k, 3] > 3.0 and not stopping and t_other_in < 4.0
-                if not (granted or fast):
-                    continue
-                if t_other_in < t_out + 1.5 and t_in < t_other_out + 1.5:
-                    return False
-        return True
 
     # -- passing a blocker -------------------------------------------------------
     def _plan_pass(
@@ -552,7 +570,7 @@ class Expert:
         s_end_on_target, _ = target.centre.project(float(p_end[0]), float(p_end[1]))
         s_ego_on_target, _ = target.centre.project(ego.x_m, ego.y_m)
         for k in np.flatnonzero(lanes == target_lane):
-            if flags[k] & FLAG_STATIC:
+            if flags[k] & ActorFlag.STATIC:
                 if (
                     math.hypot(st[k, 0] - ego.x_m, st[k, 1] - ego.y_m)
                     < (end - here) + 5.0

@@ -14,24 +14,90 @@ generator, so a seed fixes every scenario.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
+from schemas.common import ActorFlag, VehicleMode
 from schemas.route import ScenarioSpec, ScenarioType
 from schemas.sim import ActorKind, TurnKind
-from services.sim.world.traffic import (
-    FLAG_HAZARD,
-    FLAG_NO_LANE_CHANGE,
-    FLAG_RUNS_RED,
-    FLAG_STATIC,
-    VehicleMode,
-)
+from services.driving.road import Town
+from services.driving.route import PlannedRoute
+from services.sim.world.pedestrians import Walker
 
-if TYPE_CHECKING:
-    from services.sim.world.world import World
+__all__ = ["SCENARIO_CLASSES", "Scenario", "ScenarioHost", "build_scenario"]
 
-__all__ = ["SCENARIO_CLASSES", "Scenario", "build_scenario"]
+
+class ScenarioHost(Protocol):
+    """What a scenario may see and do in the world (and nothing more)."""
+
+    town: Town
+    route: PlannedRoute
+    t: float
+    progress_m: float
+
+    @property
+    def ego_speed_mps(self) -> float: ...
+
+    def spawn_vehicle(
+        self,
+        lane: int,
+        s: float,
+        *,
+        v: float = 0.0,
+        flags: ActorFlag | None = None,
+        mode: VehicleMode = VehicleMode.DRIVE,
+        lateral_m: float = 0.0,
+    ) -> int:
+        """Place a vehicle; returns its actor id."""
+        ...
+
+    def override_speed(self, aid: int, speed_mps: float | None) -> None: ...
+
+    def override_accel(self, aid: int, accel_mps2: float | None) -> None: ...
+
+    def release(self, aid: int) -> None:
+        """Let a parked or stalled vehicle drive on."""
+        ...
+
+    def set_route(self, aid: int, lanes: list[int]) -> None: ...
+
+    def vehicle_speed(self, aid: int) -> float | None:
+        """A vehicle's speed, None once it has left."""
+        ...
+
+    def force_green(self, group: int, duration_s: float) -> None:
+        """Hold a signal group green (the other phases of its junction red)."""
+        ...
+
+    def add_prop(
+        self,
+        x: float,
+        y: float,
+        yaw: float,
+        length: float,
+        width: float,
+        colour: tuple[float, float, float],
+        label: str,
+    ) -> int: ...
+
+    def spawn_walker_scripted(
+        self,
+        path: np.ndarray,
+        speed_mps: float,
+        start_s: float,
+        kind: ActorKind = ActorKind.PEDESTRIAN,
+    ) -> Walker: ...
+
+    def control_noise(
+        self, steer_std: float, throttle_std: float, duration_s: float
+    ) -> None: ...
+
+    def spot_free(self, lane: int, s: float, clearance_m: float) -> bool: ...
+
+    def route_next_connector(self, distance_m: float) -> tuple[int, float] | None: ...
+
+    def route_junction_exit_after(self, distance_m: float) -> float | None: ...
 
 
 class Scenario:
@@ -50,18 +116,18 @@ class Scenario:
     def p(self, name: str, default: float) -> float:
         return float(self.params.get(name, default))
 
-    def setup(self, world: World) -> None:
+    def setup(self, world: ScenarioHost) -> None:
         """Place what exists from the start of the route."""
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         """Start the action (once)."""
 
-    def update(self, world: World) -> None:
+    def update(self, world: ScenarioHost) -> None:
         """Per-tick upkeep after firing."""
 
     # -- helpers -----------------------------------------------------------------
     @staticmethod
-    def _lane_spot(world: World, distance_m: float) -> tuple[int, float]:
+    def _lane_spot(world: ScenarioHost, distance_m: float) -> tuple[int, float]:
         """(lane, s) of the route at ``distance_m`` (a driving lane)."""
         lane = world.route.lane_at(distance_m)
         p = world.route.position_at(distance_m)
@@ -69,7 +135,9 @@ class Scenario:
         return lane, s
 
     @staticmethod
-    def _opposite(world: World, lane_id: int, s: float) -> tuple[int, float] | None:
+    def _opposite(
+        world: ScenarioHost, lane_id: int, s: float
+    ) -> tuple[int, float] | None:
         lane = world.town.lanes[lane_id]
         if lane.left_id < 0 or lane.left_same_direction:
             return None
@@ -84,12 +152,12 @@ class ControlLoss(Scenario):
 
     kind = ScenarioType.CONTROL_LOSS
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         gaps = (0.0, 35.0, 60.0)
         self._windows = [self.trigger_m + g for g in gaps]
         self._next = 0
 
-    def update(self, world: World) -> None:
+    def update(self, world: ScenarioHost) -> None:
         while (
             self._next < len(self._windows)
             and world.progress_m >= self._windows[self._next]
@@ -108,27 +176,27 @@ class LeadVehicleBrake(Scenario):
 
     kind = ScenarioType.LEAD_VEHICLE_BRAKE
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         lane, s = self._lane_spot(world, world.progress_m + self.p("ahead_m", 25.0))
-        self.slot = world.spawn_vehicle(
-            lane, s, v=max(world.ego.v, 5.0), flags=FLAG_NO_LANE_CHANGE
+        self.car = world.spawn_vehicle(
+            lane, s, v=max(world.ego_speed_mps, 5.0), flags=ActorFlag.NO_LANE_CHANGE
         )
-        world.traffic.speed_override[self.slot] = self.p("speed_mps", 8.0)
+        world.override_speed(self.car, self.p("speed_mps", 8.0))
         self.brake_at = world.t + self.p("drive_s", 4.0)
         self.release_at = math.inf
 
-    def update(self, world: World) -> None:
-        tr = world.traffic
-        if self.done or tr.mode[self.slot] == VehicleMode.FREE:
+    def update(self, world: ScenarioHost) -> None:
+        speed = world.vehicle_speed(self.car)
+        if self.done or speed is None:
             self.done = True
             return
         if world.t >= self.brake_at and math.isinf(self.release_at):
-            tr.accel_override[self.slot] = -self.p("decel_mps2", 7.0)
-            if tr.v[self.slot] <= 0.05:
+            world.override_accel(self.car, -self.p("decel_mps2", 7.0))
+            if speed <= 0.05:
                 self.release_at = world.t + self.p("hold_s", 4.0)
         if world.t >= self.release_at:
-            tr.accel_override[self.slot] = np.nan
-            tr.speed_override[self.slot] = np.nan
+            world.override_accel(self.car, None)
+            world.override_speed(self.car, None)
             self.done = True
 
 
@@ -137,7 +205,7 @@ class OccludedPedestrian(Scenario):
 
     kind = ScenarioType.OCCLUDED_PEDESTRIAN
 
-    def setup(self, world: World) -> None:
+    def setup(self, world: ScenarioHost) -> None:
         d = self.trigger_m + self.p("ahead_m", 16.0)
         lane_id, s = self._lane_spot(world, d)
         lane = world.town.lanes[lane_id]
@@ -156,7 +224,7 @@ class OccludedPedestrian(Scenario):
             np.array([start, end]), self.p("speed_mps", 2.2), math.inf
         )
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         self.walker.start_s = world.t
 
 
@@ -165,7 +233,7 @@ class CyclistAfterTurn(Scenario):
 
     kind = ScenarioType.CYCLIST_AFTER_TURN
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         exit_d = world.route_junction_exit_after(world.progress_m)
         if exit_d is None:
             self.done = True
@@ -180,7 +248,9 @@ class CyclistAfterTurn(Scenario):
         start = base + right * (lane.width_m / 2 + 2.5)
         end = start - right * (span + 2.0)
         speed = self.p("speed_mps", 4.5)
-        eta_ego = max(exit_d + 10.0 - world.progress_m, 1.0) / max(world.ego.v, 3.0)
+        eta_ego = max(exit_d + 10.0 - world.progress_m, 1.0) / max(
+            world.ego_speed_mps, 3.0
+        )
         delay = max(eta_ego - (span / 2) / speed - 0.5, 0.0)
         world.spawn_walker_scripted(
             np.array([start, end]), speed, world.t + delay, kind=ActorKind.BICYCLE
@@ -192,12 +262,12 @@ class SlowLeadVehicle(Scenario):
 
     kind = ScenarioType.SLOW_LEAD_VEHICLE
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         lane, s = self._lane_spot(world, world.progress_m + self.p("ahead_m", 35.0))
-        slot = world.spawn_vehicle(lane, s, v=3.0, flags=FLAG_NO_LANE_CHANGE)
-        world.traffic.speed_override[slot] = world.town.lanes[
-            lane
-        ].speed_limit_mps / self.p("slowdown", 3.2)
+        car = world.spawn_vehicle(lane, s, v=3.0, flags=ActorFlag.NO_LANE_CHANGE)
+        world.override_speed(
+            car, world.town.lanes[lane].speed_limit_mps / self.p("slowdown", 3.2)
+        )
 
 
 class _Obstacle(Scenario):
@@ -206,13 +276,13 @@ class _Obstacle(Scenario):
     at_setup = True
     offset_m = 0.0
 
-    def setup(self, world: World) -> None:
+    def setup(self, world: ScenarioHost) -> None:
         if self.at_setup:
             # far enough that the oncoming cars are on their way before the
             # ego is close enough to decide whether to pass
             self._place(world, self.trigger_m + self.p("ahead_m", 60.0))
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         if not self.at_setup:
             self._place(world, world.progress_m + self.p("ahead_m", 50.0))
         # the oncoming stream is on its way from the start, so it is visible
@@ -228,20 +298,20 @@ class _Obstacle(Scenario):
             if start < 2.0:
                 break
             if world.spot_free(opp_lane, start, 10.0):
-                slot = world.spawn_vehicle(
-                    opp_lane, start, v=speed, flags=FLAG_NO_LANE_CHANGE
+                car = world.spawn_vehicle(
+                    opp_lane, start, v=speed, flags=ActorFlag.NO_LANE_CHANGE
                 )
-                world.traffic.speed_override[slot] = speed * 1.6
+                world.override_speed(car, speed * 1.6)
 
-    def _place(self, world: World, d: float) -> None:
+    def _place(self, world: ScenarioHost, d: float) -> None:
         lane_id, s = self._lane_spot(world, d)
         self.lane_id, self.s = lane_id, s
         lane = world.town.lanes[lane_id]
         lateral = -self.offset_m
-        self.slot = world.spawn_vehicle(
+        self.car = world.spawn_vehicle(
             lane_id,
             s,
-            flags=FLAG_STATIC | FLAG_HAZARD,
+            flags=ActorFlag.STATIC | ActorFlag.HAZARD,
             mode=VehicleMode.PARKED,
             lateral_m=lateral,
         )
@@ -285,7 +355,7 @@ class ConstructionZone(Scenario):
 
     kind = ScenarioType.CONSTRUCTION_ZONE
 
-    def setup(self, world: World) -> None:
+    def setup(self, world: ScenarioHost) -> None:
         d0 = self.trigger_m + self.p("ahead_m", 30.0)
         length = self.p("length_m", 30.0)
         lane_id, s = self._lane_spot(world, d0)
@@ -314,22 +384,23 @@ class JunctionDeadlock(Scenario):
 
     kind = ScenarioType.JUNCTION_DEADLOCK
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         exit_d = world.route_junction_exit_after(world.progress_m)
         if exit_d is None:
             self.done = True
             return
         lane_id, s = self._lane_spot(world, exit_d + 3.0)
-        self.slot = world.spawn_vehicle(
-            lane_id, s, flags=FLAG_HAZARD | FLAG_NO_LANE_CHANGE, mode=VehicleMode.PARKED
+        self.car = world.spawn_vehicle(
+            lane_id,
+            s,
+            flags=ActorFlag.HAZARD | ActorFlag.NO_LANE_CHANGE,
+            mode=VehicleMode.PARKED,
         )
         self.release_at = world.t + self.p("duration_s", 30.0)
 
-    def update(self, world: World) -> None:
+    def update(self, world: ScenarioHost) -> None:
         if not self.done and world.t >= self.release_at:
-            tr = world.traffic
-            tr.mode[self.slot] = VehicleMode.DRIVE
-            tr.flags[self.slot] &= ~(FLAG_HAZARD | FLAG_STATIC)
+            world.release(self.car)
             self.done = True
 
 
@@ -338,7 +409,7 @@ class KerbPedestrian(Scenario):
 
     kind = ScenarioType.KERB_PEDESTRIAN
 
-    def setup(self, world: World) -> None:
+    def setup(self, world: ScenarioHost) -> None:
         lane_id, s = self._lane_spot(world, self.trigger_m + self.p("ahead_m", 20.0))
         lane = world.town.lanes[lane_id]
         h = lane.heading_at(s)
@@ -354,11 +425,11 @@ class KerbPedestrian(Scenario):
 class _JunctionTraffic(Scenario):
     """Crossing or oncoming cars at the next junction on the route."""
 
-    def _movers(self, world: World) -> list[tuple[int, int]]:
+    def _movers(self, world: ScenarioHost) -> list[tuple[int, int]]:
         """(approach lane, connector) pairs that should carry traffic."""
         raise NotImplementedError
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         info = world.route_next_connector(world.progress_m)
         if info is None:
             self.done = True
@@ -372,17 +443,17 @@ class _JunctionTraffic(Scenario):
                 s = lane.length - self.p("first_m", 25.0) - k * gap
                 if s < 2.0 or not world.spot_free(approach, s, 9.0):
                     continue
-                slot = world.spawn_vehicle(
+                car = world.spawn_vehicle(
                     approach, s, v=min(lane.speed_limit_mps, 8.0), flags=self.flags
                 )
-                world.traffic.set_route(slot, [conn])
-                if self.flags & FLAG_RUNS_RED:
-                    world.traffic.speed_override[slot] = self.p("speed_mps", 10.0)
+                world.set_route(car, [conn])
+                if self.flags & ActorFlag.RUNS_RED:
+                    world.override_speed(car, self.p("speed_mps", 10.0))
 
-    flags = FLAG_NO_LANE_CHANGE
+    flags = ActorFlag.NO_LANE_CHANGE
 
     def _conflicting_approaches(
-        self, world: World, want_straight: bool = True
+        self, world: ScenarioHost, want_straight: bool = True
     ) -> list[tuple[int, int]]:
         town = world.town
         my_conn = town.lanes[self.conn]
@@ -407,9 +478,9 @@ class RedLightRunner(_JunctionTraffic):
     """LB 7: at a signalised junction a crossing car runs its red light."""
 
     kind = ScenarioType.RED_LIGHT_RUNNER
-    flags = FLAG_NO_LANE_CHANGE | FLAG_RUNS_RED
+    flags = ActorFlag.NO_LANE_CHANGE | ActorFlag.RUNS_RED
 
-    def trigger(self, world: World) -> None:
+    def trigger(self, world: ScenarioHost) -> None:
         info = world.route_next_connector(world.progress_m)
         if info is None:
             self.done = True
@@ -421,14 +492,16 @@ class RedLightRunner(_JunctionTraffic):
         if group is not None:
             world.force_green(group, self.p("green_s", 15.0))
         movers = self._conflicting_approaches(world)[:1]
-        ego_eta = max(self.entry_d - world.progress_m, 1.0) / max(world.ego.v, 6.0)
+        ego_eta = max(self.entry_d - world.progress_m, 1.0) / max(
+            world.ego_speed_mps, 6.0
+        )
         speed = self.p("speed_mps", 10.0)
         for approach, conn in movers:
             lane = town.lanes[approach]
             s = max(lane.length - speed * max(ego_eta - 1.0, 1.0), 2.0)
-            slot = world.spawn_vehicle(approach, s, v=speed, flags=self.flags)
-            world.traffic.set_route(slot, [conn])
-            world.traffic.speed_override[slot] = speed
+            car = world.spawn_vehicle(approach, s, v=speed, flags=self.flags)
+            world.set_route(car, [conn])
+            world.override_speed(car, speed)
 
 
 class UnprotectedLeft(_JunctionTraffic):
@@ -436,7 +509,7 @@ class UnprotectedLeft(_JunctionTraffic):
 
     kind = ScenarioType.UNPROTECTED_LEFT
 
-    def _movers(self, world: World) -> list[tuple[int, int]]:
+    def _movers(self, world: ScenarioHost) -> list[tuple[int, int]]:
         town = world.town
         my_conn = town.lanes[self.conn]
         h_in = town.lanes[my_conn.predecessors[0]].heading_at(
@@ -462,7 +535,7 @@ class RightTurnCrossing(_JunctionTraffic):
 
     kind = ScenarioType.RIGHT_TURN_CROSSING
 
-    def _movers(self, world: World) -> list[tuple[int, int]]:
+    def _movers(self, world: ScenarioHost) -> list[tuple[int, int]]:
         return self._conflicting_approaches(world)[:1]
 
 
@@ -471,7 +544,7 @@ class UnsignalisedJunction(_JunctionTraffic):
 
     kind = ScenarioType.UNSIGNALISED_JUNCTION
 
-    def _movers(self, world: World) -> list[tuple[int, int]]:
+    def _movers(self, world: ScenarioHost) -> list[tuple[int, int]]:
         return self._conflicting_approaches(world)[:2]
 
 

@@ -7,92 +7,158 @@ enter a junction may go, and whether a car on a multi-lane road changes
 lane (once per second each).
 
 Right of way (instead of highway-env's pairwise prediction, which crashes
-at its intersections, ``research/sim.md`` §0): a car may enter a junction
-only if its signal allows, it has stopped at its stop sign, its exit has
-room, and no car (or the ego) that is inside, granted, or has priority
-will be in one of its connector's conflict zones while it passes.
+at its intersections, ``research/sim.md`` §0) is the rule of
+:mod:`services.driving.right_of_way`, the same one the expert follows: a
+car may enter a junction only if its signal allows, it has stopped at its
+stop sign, its exit has room, and no car (or the ego) that is inside,
+granted, or has priority will be in one of its connector's conflict zones
+while it passes.
+
+One tick reads one :class:`TrafficInputs`; scenarios steer single cars
+through the world's host methods, which call :meth:`Traffic.override_speed`,
+:meth:`Traffic.override_accel`, :meth:`Traffic.release` and
+:meth:`Traffic.set_route`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from schemas.sim import ActorKind, JunctionControl, SignalState, TurnKind
-from services.driving.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
+from schemas.common import EGO_ID, ActorFlag, VehicleMode
+from schemas.sim import ActorKind
+from services.driving.corridor import (
+    SAMPLE_Q_M,
+    Footprints,
+    path_hits,
+    predict_along_lanes,
+)
 from services.driving.geometry import wrap_angle
 from services.driving.kinematics import (
+    IDMParams,
     bicycle_step,
     idm_accel,
+    look_ahead_speed,
     pure_pursuit_steer,
-    time_to_cover,
 )
 from services.driving.lane_table import LaneTable
+from services.driving.right_of_way import (
+    Occupancy,
+    Occupant,
+    RightOfWayConfig,
+    may_enter,
+    must_stop_for_signal,
+    stop_sign_pending,
+    stopped_at_line,
+)
 from services.driving.road import Town
 
-__all__ = [
-    "FLAG_GRANTED",
-    "FLAG_HAZARD",
-    "FLAG_RUNS_RED",
-    "FLAG_STATIC",
-    "Occupant",
-    "Traffic",
-    "VehicleMode",
-]
-
-FLAG_STATIC = 1
-"""Parked, broken down or otherwise not going to move."""
-FLAG_HAZARD = 2
-"""Hazard lights on (broken down, double parked)."""
-FLAG_RUNS_RED = 4
-"""Ignores signals and right of way (scenario 7)."""
-FLAG_GRANTED = 8
-"""Holds permission to enter the next junction."""
-FLAG_NO_LANE_CHANGE = 16
+__all__ = ["EgoPose", "Traffic", "TrafficConfig", "TrafficInputs"]
 
 PATH_DEPTH = 5
 """Upcoming lanes kept per vehicle."""
-APPROACH_MARGIN_M = 12.0
-"""Distance before the stop line (beyond braking) at which a car asks to enter."""
-WINDOW_MARGIN_S = 1.5
-"""Separation kept between two cars' passages through one conflict zone."""
-PRIORITY_HORIZON_S = 6.0
-"""A car with priority arriving within this time makes others wait."""
-STOP_SIGN_WAIT_S = 1.0
-"""How long a car stands at a stop line before it may go."""
-STUCK_RESPAWN_S = 40.0
-"""A background car standing still this long (not at a signal) is respawned."""
-JUNCTION_STUCK_RESPAWN_S = 20.0
-LANE_CHANGE_AFTER_JUNCTION_M = 25.0
-"""No lane change this close to the start of a lane (cars leave the junction)."""
-STATIC_WAIT_RESPAWN_S = 6.0
-"""A background car standing this long behind a static obstacle leaves."""
 
 
-class VehicleMode:
-    """What drives a slot."""
+@dataclass(frozen=True)
+class TrafficConfig:
+    """Driving style and housekeeping of NPC traffic (defaults in one place)."""
 
-    FREE = 0
-    DRIVE = 1
-    PARKED = 2
+    right_of_way: RightOfWayConfig = field(default_factory=RightOfWayConfig)
+    """The junction rule, shared with the expert."""
+    approach_margin_m: float = 12.0
+    """Distance before the stop line (beyond braking) at which a car asks to enter."""
+    approach_decel_mps2: float = 2.5
+    """Braking assumed when working out how early a car must ask."""
+    ask_near_m: float = 6.0
+    """Closer than this to the line a car asks every tick (else every third)."""
+    stop_line_jam_m: float = 0.3
+    """Gap kept to a stop line when held there [m]."""
+    corridor_margin_m: float = 0.25
+    """Added to a car's half width when sweeping its path [m]."""
+    max_steer_rad: float = 0.6
+    look_ahead_m: tuple[float, float, float, float] = (3.0, 0.5, 4.0, 12.0)
+    """Pure pursuit look-ahead: base, per m/s of speed, lower and upper bound [m]."""
+    speed_factor: tuple[float, float] = (0.85, 1.05)
+    """Range of the share of the limit each car aims for."""
+    headway_s: tuple[float, float] = (1.2, 1.8)
+    jam_m: tuple[float, float] = (1.8, 2.6)
+    accel_mps2: tuple[float, float] = (2.0, 3.0)
+    comfort_decel_mps2: float = 3.0
+    lane_change_period_s: float = 1.0
+    """How often a car considers a lane change."""
+    lane_change_hold_s: float = 4.0
+    """No further lane change this long after one."""
+    lane_change_after_junction_m: float = 25.0
+    """No lane change this close to the start of a lane (cars leave the junction)."""
+    lane_change_before_junction_m: float = 30.0
+    mobil_threshold_mps2: float = 0.3
+    """Acceleration gain a lane change must bring (MOBIL)."""
+    mobil_politeness: float = 0.2
+    mobil_right_bias_mps2: float = 0.15
+    """Keep-right bias of MOBIL."""
+    mobil_safe_decel_mps2: float = 3.0
+    """Hardest braking a lane change may impose on the new follower."""
+    min_follower_gap_m: float = 2.0
+    min_ego_follower_gap_m: float = 8.0
+    """Gap a lane change must leave in front of the ego [m]."""
+    stuck_respawn_s: float = 40.0
+    """A background car standing still this long (not at a signal) is respawned."""
+    junction_stuck_respawn_s: float = 20.0
+    """Same, for a car standing in a junction (and the ego-deadlock breaker)."""
+    red_wait_max_s: float = 90.0
+    """A car waits at a red light at most this long before it is respawned."""
+    static_wait_respawn_s: float = 6.0
+    """A background car standing this long behind a static obstacle leaves."""
+    respawn_far_m: float = 25.0
+    """Stuck cars this far from the ego are respawned without further ado."""
+    respawn_min_ego_m: float = 60.0
+    """Respawned cars appear at least this far from the ego."""
+    spawn_clearance_m: float = 12.0
+    head_on_m: float = 30.0
+    head_on_rad: float = math.radians(120.0)
+    """A car facing the ego within ``head_on_m`` this far off its heading faces it."""
 
 
-@dataclass(slots=True)
-class Occupant:
-    """An actor on a lane, as right-of-way checks see it."""
+@dataclass(frozen=True)
+class EgoPose:
+    """Where the ego is and how fast it goes."""
 
-    key: int
-    """Traffic slot, or -1 for the ego."""
-    s: float
-    v: float
-    length: float
-    priority: bool = False
-    """For the ego: whether it claims right of way (it is moving)."""
-    next_lane: int = -1
-    """The connector the actor will take next, -1 when unknown."""
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float
+
+
+@dataclass(frozen=True)
+class TrafficInputs:
+    """Everything one traffic tick reads from the rest of the world."""
+
+    dt_s: float
+    t_s: float
+    feet: Footprints
+    """Footprints of every actor now (vehicles, walkers, props, the ego)."""
+    occupancy: Occupancy
+    """Drivers by lane, the ego included, for the junction rule."""
+    signal_states: np.ndarray
+    """SignalState code per group."""
+    signal_left_s: np.ndarray
+    """How long each group keeps its state (0 when unknown)."""
+    ego: EgoPose
+    avoid_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    """Other occupied points (walkers, props) that respawns keep away from."""
+
+
+FOLLOWER_IDM = IDMParams(
+    accel_mps2=2.5, comfort_decel_mps2=3.0, headway_s=1.5, jam_m=2.0
+)
+"""A typical driver, as a car changing lanes expects its new follower to be."""
+
+
+def _clear(flags: np.ndarray, idx: np.ndarray | int, flag: ActorFlag) -> None:
+    flags[idx] &= ~np.int64(flag)
 
 
 class Traffic:
@@ -105,18 +171,15 @@ class Traffic:
         rng: np.random.Generator,
         next_id: Callable[[], int],
         capacity: int = 256,
+        config: TrafficConfig | None = None,
     ) -> None:
         self.town = town
+        self.cfg = config or TrafficConfig()
         self.next_id = next_id
-        self.ego_xy = np.zeros(2)
-        """Where the ego is (respawns keep away from it)."""
-        self.ego_id = 1
-        """Actor id of the ego."""
-        self.ego_yaw = 0.0
-        self.extra_xy = np.zeros((0, 2))
-        """Other occupied points (pedestrians, props) respawns avoid."""
         self.table = table
         self.rng = rng
+        self._ego = EgoPose(0.0, 0.0, 0.0, 0.0)
+        self._avoid_xy = np.zeros((0, 2))
         n = capacity
         self.mode = np.zeros(n, dtype=np.int8)
         self.aid = np.full(n, -1, dtype=np.int64)
@@ -135,7 +198,7 @@ class Traffic:
         self.headway = np.full(n, 1.5)
         self.jam = np.full(n, 2.0)
         self.a_max = np.full(n, 2.5)
-        self.b_comf = np.full(n, 3.0)
+        self.b_comf = np.full(n, self.cfg.comfort_decel_mps2)
         self.flags = np.zeros(n, dtype=np.int64)
         self.speed_override = np.full(n, np.nan)
         self.accel_override = np.full(n, np.nan)
@@ -159,6 +222,39 @@ class Traffic:
         self.respawns = 0
         self._tick = 0
 
+    def idm(self, idx: np.ndarray | int) -> IDMParams:
+        """The IDM parameters of the cars in slots ``idx``."""
+        return IDMParams(
+            self.a_max[idx], self.b_comf[idx], self.headway[idx], self.jam[idx]
+        )
+
+    def slot_of(self, aid: int) -> int | None:
+        """The slot of actor ``aid`` (None once it has left)."""
+        found = np.flatnonzero((self.aid == aid) & (self.mode != VehicleMode.FREE))
+        return int(found[0]) if len(found) else None
+
+    def occupant(self, i: int) -> Occupant:
+        """Vehicle ``i`` as the right-of-way rule sees it."""
+        return self.occupants(np.array([i]))[0]
+
+    def occupants(self, idx: np.ndarray) -> list[Occupant]:
+        """Vehicles in slots ``idx`` as the right-of-way rule sees them."""
+        flags = self.flags[idx]
+        columns = zip(
+            self.aid[idx].tolist(),
+            self.lane[idx].tolist(),
+            self.s[idx].tolist(),
+            self.v[idx].tolist(),
+            self.length[idx].tolist(),
+            self.path[idx, 0].tolist(),
+            ((flags & ActorFlag.GRANTED) != 0).tolist(),
+            ((flags & ActorFlag.RUNS_RED) != 0).tolist(),
+            self.stopped_at[idx].tolist(),
+            ((flags & ActorFlag.STATIC) != 0).tolist(),
+            strict=True,
+        )
+        return [Occupant(*c) for c in columns]
+
     # -- slots ---------------------------------------------------------------
     @property
     def active(self) -> np.ndarray:
@@ -180,15 +276,15 @@ class Traffic:
         length: float = 4.6,
         width: float = 1.9,
         kind: ActorKind = ActorKind.VEHICLE,
-        mode: int = VehicleMode.DRIVE,
-        flags: int = 0,
+        mode: VehicleMode = VehicleMode.DRIVE,
+        flags: ActorFlag | None = None,
         lateral_m: float = 0.0,
         background: bool = False,
         pose: tuple[float, float, float] | None = None,
     ) -> int:
         """Place a vehicle on ``lane`` at ``s`` (or at an explicit pose)."""
         i = self._free_slot()
-        self.mode[i] = mode
+        self.mode[i] = int(mode)
         self.aid[i] = aid
         self.kind[i] = int(kind)
         self.lane[i] = lane
@@ -204,7 +300,7 @@ class Traffic:
         self.length[i] = length
         self.width[i] = width
         self.wheelbase[i] = max(length * 0.6, 1.0)
-        self.flags[i] = flags
+        self.flags[i] = int(flags or 0)
         self.lane_offset[i] = lateral_m
         self.lateral[i] = lateral_m
         self.speed_override[i] = np.nan
@@ -213,10 +309,11 @@ class Traffic:
         self.still_s[i] = 0.0
         self.lc_timer[i] = float(self.rng.uniform(0.0, 1.0))
         self.background[i] = background
-        self.v_factor[i] = float(self.rng.uniform(0.85, 1.05))
-        self.headway[i] = float(self.rng.uniform(1.2, 1.8))
-        self.jam[i] = float(self.rng.uniform(1.8, 2.6))
-        self.a_max[i] = float(self.rng.uniform(2.0, 3.0))
+        cfg = self.cfg
+        self.v_factor[i] = float(self.rng.uniform(*cfg.speed_factor))
+        self.headway[i] = float(self.rng.uniform(*cfg.headway_s))
+        self.jam[i] = float(self.rng.uniform(*cfg.jam_m))
+        self.a_max[i] = float(self.rng.uniform(*cfg.accel_mps2))
         self.colour[i] = self._random_colour()
         self.path[i] = -1
         self._extend_path(i)
@@ -251,6 +348,21 @@ class Traffic:
         self.path[i, : len(lanes)] = lanes
         self._extend_path(i)
 
+    def override_speed(self, i: int, speed_mps: float | None) -> None:
+        """Cap vehicle ``i``'s desired speed (None: back to its lane's limit)."""
+        self.speed_override[i] = np.nan if speed_mps is None else speed_mps
+
+    def override_accel(self, i: int, accel_mps2: float | None) -> None:
+        """Impose vehicle ``i``'s acceleration (None: back to IDM)."""
+        self.accel_override[i] = np.nan if accel_mps2 is None else accel_mps2
+
+    def release(self, i: int) -> None:
+        """Let a parked or stalled vehicle drive on (hazards off)."""
+        self.mode[i] = int(VehicleMode.DRIVE)
+        _clear(self.flags, i, ActorFlag.HAZARD | ActorFlag.STATIC)
+        self.speed_override[i] = np.nan
+        self.accel_override[i] = np.nan
+
     def _open(self, lane: int) -> bool:
         """Not blocked by a static obstacle (for a connector: nor its exit)."""
         if lane in self.blocked_lanes:
@@ -278,26 +390,10 @@ class Traffic:
     # -- geometry along paths ------------------------------------------------
     def along(self, idx: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lane and s at distance ``dist`` (n, K) ahead along each vehicle's path."""
-        seq = np.column_stack((self.lane[idx], self.path[idx]))  # (n, 1+D)
-        valid = seq >= 0
-        lens = np.where(valid, self.table.length[np.maximum(seq, 0)], 0.0)
-        lens[:, 0] -= self.s[idx]
-        lens = np.maximum(lens, 0.0)
-        cum = np.cumsum(lens, axis=1)  # end of each lane, relative to now
-        last_valid = valid.sum(axis=1) - 1
-        seg = (dist[:, :, None] >= cum[:, None, :]).sum(axis=2)
-        seg = np.minimum(seg, last_valid[:, None])
-        rows = np.arange(len(idx))[:, None]
-        start = np.where(seg > 0, cum[rows, np.maximum(seg - 1, 0)], 0.0)
-        s_on = dist - start + np.where(seg == 0, self.s[idx][:, None], 0.0)
-        lane = seq[rows, seg]
-        s_on = np.minimum(s_on, self.table.length[lane])
-        return lane, s_on
+        return self.table.along(self.lane[idx], self.s[idx], self.path[idx], dist)
 
-    def predicted(
-        self, drive: np.ndarray, horizons_s: tuple[float, ...] = (1.0, 2.0)
-    ) -> Footprints:
-        """Where moving cars in or near a junction will be after ``horizons_s``.
+    def predicted(self, drive: np.ndarray) -> Footprints:
+        """Where moving cars in or near a junction will be shortly.
 
         Elsewhere cars follow each other in lanes, which the present
         footprints already cover; predictions matter where paths cross.
@@ -309,181 +405,44 @@ class Traffic:
             & (nxt >= 0)
             & (self.table.length[lane] - self.s[drive] < 35.0)
         )
-        moving = drive[(self.v[drive] > 1.0) & near_junction]
-        if len(moving) == 0:
-            return footprints(np.zeros(0, np.int64), *(np.zeros(0),) * 6)
-        h = np.array(horizons_s)
-        lane, s = self.along(moving, self.v[moving][:, None] * h[None, :])  # (m, H)
-        p, yaw = self.table.pose(lane.reshape(-1), s.reshape(-1))
-        rep = lambda a: np.repeat(a, len(h))  # noqa: E731 - row-major (vehicle, horizon)
-        f = footprints(
-            rep(self.aid[moving]),
-            p[:, 0],
-            p[:, 1],
-            yaw,
-            rep(self.v[moving]),
-            rep(self.length[moving]),
-            rep(self.width[moving]),
+        m = drive[(self.v[drive] > 1.0) & near_junction]
+        return predict_along_lanes(
+            self.table,
+            self.aid[m],
+            self.lane[m],
+            self.s[m],
+            self.path[m],
+            self.v[m],
+            self.length[m],
+            self.width[m],
         )
-        per = np.maximum(
-            1,
-            np.ceil(
-                rep(self.length[moving]) / np.maximum(rep(self.width[moving]), 0.1)
-            ),
-        ).astype(int)
-        f.time_s = np.repeat(np.tile(h, len(moving)), per)
-        return f
 
     # -- junction permission -------------------------------------------------
-    def _deny(self, i: int, reason: str) -> bool:
-        self.denial[i] = reason
-        return False
-
-    def _may_enter(
-        self,
-        i: int,
-        conn_id: int,
-        stop_dist: float,
-        t: float,
-        occupancy: dict[int, list[Occupant]],
-        signal_states: np.ndarray,
-    ) -> bool:
-        town = self.town
-        conn = town.lanes[conn_id]
-        junction = town.junctions[conn.junction_id]
-        lane_id = int(self.lane[i])
-        runs_red = bool(self.flags[i] & FLAG_RUNS_RED)
-        v = float(self.v[i])
-        if runs_red:
+    def _may_enter(self, i: int, stop_dist: float, inputs: TrafficInputs) -> bool:
+        """The shared junction rule for vehicle ``i`` (a refusal is noted)."""
+        if self.flags[i] & ActorFlag.RUNS_RED:
             return True
-        # red lights and unserved stop signs were settled by _junction_gates
-        group = town.signal_of_lane.get(lane_id)
-        if (
-            group is not None
-            and signal_states[group] == SignalState.YELLOW
-            and stop_dist > max(2.0, v * 1.0)
-        ):
-            return self._deny(i, "yellow light")
-        # room at the exit and no queue inside
-        exit_lane = conn.successors[0]
-        for occ in occupancy.get(exit_lane, ()):
-            if occ.s - occ.length / 2 < self.length[i] + 4.0 and occ.v < 2.0:
-                return self._deny(i, f"exit blocked by {occ.key}")
-        for occ in occupancy.get(conn_id, ()):
-            if occ.v < 1.0:
-                return self._deny(i, f"queue in the junction ({occ.key})")
-        my_road = town.lanes[lane_id].road_id
-        minor = junction.control in (
-            JunctionControl.MINOR_STOP,
-            JunctionControl.PRIORITY,
-            JunctionControl.MERGE,
-        ) and (bool(junction.major_roads) and my_road not in junction.major_roads)
-        to_conn = stop_dist + (
-            town.lanes[lane_id].length
-            - (town.lanes[lane_id].stop_s_m or town.lanes[lane_id].length)
+        decision = may_enter(
+            self.town,
+            self.occupant(i),
+            int(self.path[i, 0]),
+            stop_dist,
+            inputs.signal_states,
+            inputs.occupancy,
+            self.cfg.right_of_way,
         )
-        v_conn = min(conn.curve_speed_mps, conn.speed_limit_mps) * 0.9
-        half = float(self.length[i]) / 2
-        for conflict in junction.conflicts_of(conn_id):
-            other = conflict.other(conn_id)
-            a0, a1 = conflict.interval(conn_id)
-            b0, b1 = conflict.interval(other)
-            t_in = time_to_cover(to_conn + a0 - half - 1.0, v, v_conn)
-            t_out = time_to_cover(to_conn + a1 + half + 1.0, v, v_conn)
-            for occ in occupancy.get(other, ()):
-                if occ.key == i:
-                    continue
-                if occ.s - occ.length / 2 > b1 + 0.5:
-                    continue  # already past the zone
-                if occ.s + occ.length / 2 > b0 - 1.0:
-                    return self._deny(i, f"{occ.key} inside conflict zone on {other}")
-                v_other = min(
-                    town.lanes[other].curve_speed_mps, town.lanes[other].speed_limit_mps
-                )
-                t_other = time_to_cover(b0 - occ.s - occ.length / 2, occ.v, v_other)
-                if t_other < t_out + WINDOW_MARGIN_S:
-                    return self._deny(i, f"{occ.key} about to cross on {other}")
-            for pred in town.lanes[other].predecessors:
-                for occ in occupancy.get(pred, ()):
-                    if occ.key == i:
-                        continue
-                    if occ.next_lane != other:
-                        continue
-                    if occ.key >= 0:
-                        granted = bool(self.flags[occ.key] & FLAG_GRANTED)
-                        priority = granted or self._has_priority(
-                            occ.key, i, junction, other, conn, signal_states, minor
-                        )
-                    else:
-                        priority = occ.priority
-                    if not priority:
-                        continue
-                    # cars pull away from a standstill: time them accelerating
-                    remaining = town.lanes[pred].length - occ.s - occ.length / 2
-                    v_other = min(
-                        town.lanes[other].curve_speed_mps,
-                        town.lanes[other].speed_limit_mps,
-                    )
-                    t_other_in = time_to_cover(remaining + b0, occ.v, v_other)
-                    t_other_out = time_to_cover(
-                        remaining + b1 + occ.length, occ.v, v_other
-                    )
-                    if t_other_in > PRIORITY_HORIZON_S and not (
-                        occ.key >= 0 and self.flags[occ.key] & FLAG_GRANTED
-                    ):
-                        continue
-                    if (
-                        t_other_in < t_out + WINDOW_MARGIN_S
-                        and t_in < t_other_out + WINDOW_MARGIN_S
-                    ):
-                        return self._deny(i, f"{occ.key} has right of way on {other}")
-        return True
-
-    def _has_priority(
-        self,
-        j: int,
-        i: int,
-        junction,
-        other_conn: int,
-        my_conn,
-        signal_states: np.ndarray,
-        i_minor: bool,
-    ) -> bool:
-        """Whether car j (approaching ``other_conn``) goes before car i."""
-        town = self.town
-        j_lane = int(self.lane[j])
-        control = junction.control
-        if control is JunctionControl.SIGNAL:
-            group = town.signal_of_lane.get(j_lane)
-            if group is None or signal_states[group] == SignalState.RED:
-                return False
-            if signal_states[group] == SignalState.YELLOW:
-                # on yellow only a car too close to stop still comes (left turns clear)
-                remaining = self.table.stop_s[j_lane] - self.s[j] - self.length[j] / 2
-                if remaining > self.v[j] ** 2 / (2 * 4.0) + 1.0:
-                    return False
-            return (
-                my_conn.turn is TurnKind.LEFT
-                and town.lanes[other_conn].turn is not TurnKind.LEFT
-            )
-        if control is JunctionControl.ALL_WAY_STOP:
-            tj, ti = self.stopped_at[j], self.stopped_at[i]
-            return not math.isnan(tj) and (math.isnan(ti) or tj < ti)
-        j_major = town.lanes[j_lane].road_id in junction.major_roads
-        return j_major and i_minor
+        if not decision.go:
+            self.denial[i] = decision.reason
+        return decision.go
 
     # -- the tick ------------------------------------------------------------
-    def step(
-        self,
-        dt: float,
-        t: float,
-        feet: Footprints,
-        occupancy: dict[int, list[Occupant]],
-        signal_states: np.ndarray,
-        ego_xy: np.ndarray,
-    ) -> None:
-        """Advance every driving vehicle by ``dt``."""
+    def step(self, inputs: TrafficInputs) -> None:
+        """Advance every driving vehicle by one tick."""
         self._tick += 1
+        self._ego = inputs.ego
+        self._avoid_xy = inputs.avoid_xy
+        cfg = self.cfg
+        dt = inputs.dt_s
         drive = np.flatnonzero(self.mode == VehicleMode.DRIVE)
         if len(drive) == 0:
             return
@@ -491,8 +450,8 @@ class Traffic:
         q = SAMPLE_Q_M
         lanes_k, s_k = self.along(drive, np.broadcast_to(q, (n, len(q))))
         pts, heads = self.table.pose(lanes_k, s_k)
-        half_w = self.width[drive] / 2 + 0.25
-        feet = Footprints.join(feet, self.predicted(drive))
+        half_w = self.width[drive] / 2 + cfg.corridor_margin_m
+        feet = Footprints.join(inputs.feet, self.predicted(drive))
         hits = path_hits(
             np.column_stack((self.x[drive], self.y[drive])),
             self.yaw[drive],
@@ -508,48 +467,48 @@ class Traffic:
         lead_v = np.maximum(hits.speed_along_mps, 0.0)
         self.blocker[drive] = hits.owner
         # speed target: lane limit, curves ahead, overrides
-        caps = self.table.speed_cap[lanes_k] * self.v_factor[drive][:, None]
-        reach = np.sqrt(caps**2 + 2.0 * 2.0 * np.maximum(q[None, :] - 4.0, 0.0))
-        v0 = np.minimum(
-            reach.min(axis=1),
-            self.table.speed_cap[self.lane[drive]] * self.v_factor[drive],
+        factor = self.v_factor[drive]
+        v0 = look_ahead_speed(
+            self.table.speed_cap[lanes_k] * factor[:, None],
+            q,
+            self.table.speed_cap[self.lane[drive]] * factor,
         )
         override = ~np.isnan(self.speed_override[drive])
         v0 = np.where(override, np.minimum(v0, self.speed_override[drive]), v0)
-        # junction entries
+        # junction entries: only cars on a lane that ends at a junction they
+        # are about to enter
         v = self.v[drive]
-        # only cars on a lane that ends at a junction they are about to enter
         nxt = self.path[drive, 0]
         approaching = ~self.table.is_connector[self.lane[drive]] & (nxt >= 0)
         approaching &= self.table.is_connector[np.maximum(nxt, 0)]
         remaining = (
             self.table.stop_s[self.lane[drive]] - self.s[drive] - self.length[drive] / 2
         )
-        approaching &= remaining < v * v / (2 * 2.5) + APPROACH_MARGIN_M + 1.0
+        approaching &= (
+            remaining
+            < v * v / (2 * cfg.approach_decel_mps2) + cfg.approach_margin_m + 1.0
+        )
         # a car queued behind another that stops before the line has nothing to ask yet
         approaching &= gap > remaining - 1.0
-        self.flags[drive[~approaching]] &= ~FLAG_GRANTED
-        stop_gap = self._junction_gates(
-            drive, approaching, remaining, v, t, occupancy, signal_states
-        )
+        _clear(self.flags, drive[~approaching], ActorFlag.GRANTED)
+        stop_gap = self._junction_gates(drive, approaching, remaining, v, inputs)
         use_stop = stop_gap < gap
         gap = np.where(use_stop, stop_gap, gap)
         lead_v = np.where(use_stop, 0.0, lead_v)
+        idm = self.idm(drive)
         acc = idm_accel(
             v,
             v0,
             gap,
             v - lead_v,
-            self.a_max[drive],
-            self.b_comf[drive],
-            self.headway[drive],
-            np.where(use_stop, 0.3, self.jam[drive]),
+            idm.with_jam(np.where(use_stop, cfg.stop_line_jam_m, idm.jam_m)),
         )
         forced = ~np.isnan(self.accel_override[drive])
         acc = np.where(forced, self.accel_override[drive], acc)
         self.accel[drive] = acc
         # steering: pure pursuit on the path (plus a lateral offset)
-        ld = np.clip(3.0 + 0.5 * v, 4.0, 12.0)
+        base, per_mps, lo, hi = cfg.look_ahead_m
+        ld = np.clip(base + per_mps * v, lo, hi)
         la_lane, la_s = self.along(drive, ld[:, None])
         target, _ = self.table.pose_offset(
             la_lane[:, 0], la_s[:, 0], self.lane_offset[drive]
@@ -560,7 +519,7 @@ class Traffic:
             self.yaw[drive],
             target,
             self.wheelbase[drive],
-            0.6,
+            cfg.max_steer_rad,
         )
         x, y, yaw, v_new = bicycle_step(
             self.x[drive],
@@ -583,8 +542,8 @@ class Traffic:
         self.s[drive] = np.maximum(self.s[drive] + correction, 0.0)
         self.lateral[drive] = -dx * np.sin(h) + dy * np.cos(h)
         self._advance_lanes(drive)
-        self._lane_changes(drive, dt, occupancy)
-        self._bookkeeping(drive, dt, t, ego_xy)
+        self._lane_changes(drive, dt, inputs.occupancy)
+        self._bookkeeping(drive, dt)
 
     def _junction_gates(
         self,
@@ -592,68 +551,82 @@ class Traffic:
         approaching: np.ndarray,
         remaining: np.ndarray,
         v: np.ndarray,
-        t: float,
-        occupancy: dict[int, list[Occupant]],
-        signal_states: np.ndarray,
+        inputs: TrafficInputs,
     ) -> np.ndarray:
         """Gap to a virtual stop at each car's junction entry (inf: free to go).
 
-        Red lights, unserved stop signs and held grants are decided for all
+        Signals, unserved stop signs and held grants are decided for all
         cars at once; only cars that may go are checked one by one.
         """
+        rules = self.cfg.right_of_way
+        t = inputs.t_s
         gap = np.full(len(drive), np.inf)
         lane = self.lane[drive]
-        runs_red = (self.flags[drive] & FLAG_RUNS_RED) != 0
+        runs_red = (self.flags[drive] & ActorFlag.RUNS_RED) != 0
         group = self.table.signal_group[lane]
-        state = np.where(
-            group >= 0,
-            signal_states[np.maximum(group, 0)] if len(signal_states) else 0,
-            -1,
-        )
-        red = (state == int(SignalState.RED)) & ~runs_red
+        states, left_s = inputs.signal_states, inputs.signal_left_s
+        has_group = (group >= 0) & (len(states) > 0)
+        g = np.maximum(group, 0)
+        state = np.where(has_group, states[g] if len(states) else 0, -1)
+        time_left = np.where(has_group, left_s[g] if len(left_s) else 0.0, 0.0)
         stop_lane = self.table.has_stop_sign[lane]
-        arrived = (
-            stop_lane
-            & np.isnan(self.stopped_at[drive])
-            & (v < 0.3)
-            & (remaining > -1.5)
-            & (remaining < 3.0)
-        )
+        arrived = stop_lane & np.isnan(self.stopped_at[drive])
+        arrived &= stopped_at_line(v, remaining)
         self.stopped_at[drive[arrived]] = t
-        granted = (self.flags[drive] & FLAG_GRANTED) != 0
-        rescind = granted & red & (remaining > v * v / (2 * 4.0) + 1.0)
-        self.flags[drive[rescind]] &= ~FLAG_GRANTED
-        granted &= ~rescind
-        unserved = (
-            stop_lane
-            & ~runs_red
-            & (
-                np.isnan(self.stopped_at[drive])
-                | (t - self.stopped_at[drive] < STOP_SIGN_WAIT_S)
-            )
+        granted = (self.flags[drive] & ActorFlag.GRANTED) != 0
+        left_turn = self.table.turn_left[np.maximum(self.path[drive, 0], 0)]
+        held = ~runs_red & must_stop_for_signal(
+            state,
+            remaining,
+            v,
+            committed=granted,
+            left_turn=left_turn,
+            time_left_s=time_left,
+            cfg=rules,
         )
-        hold = approaching & ~granted & (red | unserved)
+        rescind = granted & held
+        _clear(self.flags, drive[rescind], ActorFlag.GRANTED)
+        granted &= ~rescind
+        unserved = ~runs_red & stop_sign_pending(
+            stop_lane, self.stopped_at[drive], t, rules
+        )
+        hold = approaching & ~granted & (held | unserved)
         gap[hold] = np.maximum(remaining[hold], 0.0)
         # far from the line a refusal stands for a few ticks before it is asked again
-        due = (remaining < 6.0) | ((self._tick + drive) % 3 == 0)
+        due = (remaining < self.cfg.ask_near_m) | ((self._tick + drive) % 3 == 0)
         ask = approaching & ~granted & ~hold & (remaining > -2.0)
         # past the line without right of way: wait where it is
         late = approaching & ~granted & ~hold & ~ask
         gap[late] = 0.0
-        for k in np.flatnonzero(ask):
+        asking = np.flatnonzero(ask)
+        if len(asking):
+            self._sync_grants(inputs.occupancy)
+        for k in asking:
             i = int(drive[k])
-            if due[k] and self._may_enter(
-                i,
-                int(self.path[i, 0]),
-                max(float(remaining[k]), 0.0),
-                t,
-                occupancy,
-                signal_states,
-            ):
-                self.flags[i] |= FLAG_GRANTED
+            if due[k] and self._may_enter(i, max(float(remaining[k]), 0.0), inputs):
+                self.flags[i] |= int(ActorFlag.GRANTED)
+                for occ in inputs.occupancy.get(int(self.lane[i]), ()):
+                    if occ.key == self.aid[i]:
+                        occ.granted = True  # the next car asking sees it
             else:
                 gap[k] = max(float(remaining[k]), 0.0)
         return gap
+
+    def _sync_grants(self, occupancy: Occupancy) -> None:
+        """Bring the occupants' grants up to this tick's (some were just
+        rescinded or dropped)."""
+        active = np.flatnonzero(self.mode != VehicleMode.FREE)
+        granted = dict(
+            zip(
+                self.aid[active].tolist(),
+                ((self.flags[active] & ActorFlag.GRANTED) != 0).tolist(),
+                strict=True,
+            )
+        )
+        for lane in occupancy.values():
+            for occ in lane:
+                if occ.key in granted:
+                    occ.granted = granted[occ.key]
 
     def _advance_lanes(self, drive: np.ndarray) -> None:
         over = drive[self.s[drive] > self.table.length[self.lane[drive]]]
@@ -673,31 +646,33 @@ class Traffic:
                 self._extend_path(i)
                 self.stopped_at[i] = np.nan
                 if was_connector:
-                    self.flags[i] &= ~FLAG_GRANTED
+                    _clear(self.flags, i, ActorFlag.GRANTED)
 
-    def _lane_changes(
-        self, drive: np.ndarray, dt: float, occupancy: dict[int, list[Occupant]]
-    ) -> None:
+    def _lane_changes(self, drive: np.ndarray, dt: float, occupancy: Occupancy) -> None:
+        cfg = self.cfg
         self.lc_timer[drive] -= dt
         due = drive[(self.lc_timer[drive] <= 0.0)]
         for i in due:
             i = int(i)
-            self.lc_timer[i] = 1.0
-            if self.flags[i] & (FLAG_NO_LANE_CHANGE | FLAG_GRANTED) or self.v[i] < 1.0:
+            self.lc_timer[i] = cfg.lane_change_period_s
+            if (
+                self.flags[i] & (ActorFlag.NO_LANE_CHANGE | ActorFlag.GRANTED)
+                or self.v[i] < 1.0
+            ):
                 continue
             lane = self.town.lanes[int(self.lane[i])]
             # not just after a junction (cars still leave it) nor just before one
             if (
                 lane.is_connector
-                or self.s[i] > lane.length - 30.0
-                or self.s[i] < LANE_CHANGE_AFTER_JUNCTION_M
+                or self.s[i] > lane.length - cfg.lane_change_before_junction_m
+                or self.s[i] < cfg.lane_change_after_junction_m
             ):
                 continue
             current = self._lane_accel(i, int(lane.id), occupancy)
-            best, best_gain = -1, 0.3
+            best, best_gain = -1, cfg.mobil_threshold_mps2
             for target, same, bias in (
                 (lane.left_id, lane.left_same_direction, 0.0),
-                (lane.right_id, lane.right_same_direction, 0.15),
+                (lane.right_id, lane.right_same_direction, cfg.mobil_right_bias_mps2),
             ):
                 if target < 0 or not same:
                     continue
@@ -706,30 +681,29 @@ class Traffic:
                 )
                 if not safe:
                     continue
-                gain = new_acc - current + 0.2 * follower_change + bias
+                gain = new_acc - current + cfg.mobil_politeness * follower_change + bias
                 if gain > best_gain:
                     best, best_gain = target, gain
             if best >= 0:
                 self.lane[i] = best
                 self.path[i] = -1
                 self._extend_path(i)
-                self.lc_timer[i] = 4.0
+                self.lc_timer[i] = cfg.lane_change_hold_s
 
     def _lane_leader(
-        self, i: int, lane: int, occupancy: dict[int, list[Occupant]]
+        self, i: int, lane: int, occupancy: Occupancy
     ) -> tuple[float, float]:
         gap, lead_v = math.inf, 0.0
+        me = int(self.aid[i])
         for occ in occupancy.get(lane, ()):
-            if occ.key == i:
+            if occ.key == me:
                 continue
             d = occ.s - self.s[i] - (occ.length + self.length[i]) / 2
             if occ.s > self.s[i] and d < gap:
                 gap, lead_v = d, occ.v
         return gap, lead_v
 
-    def _lane_accel(
-        self, i: int, lane: int, occupancy: dict[int, list[Occupant]]
-    ) -> float:
+    def _lane_accel(self, i: int, lane: int, occupancy: Occupancy) -> float:
         gap, lead_v = self._lane_leader(i, lane, occupancy)
         v = self.v[i]
         v0 = self.table.speed_cap[lane] * self.v_factor[i]
@@ -739,32 +713,33 @@ class Traffic:
                 np.array([v0]),
                 np.array([gap]),
                 np.array([v - lead_v]),
-                self.a_max[i],
-                self.b_comf[i],
-                self.headway[i],
-                self.jam[i],
+                self.idm(i),
             )[0]
         )
 
     def _lane_accel_after(
-        self, i: int, lane: int, occupancy: dict[int, list[Occupant]]
+        self, i: int, lane: int, occupancy: Occupancy
     ) -> tuple[float, float, bool]:
+        cfg = self.cfg
         new_acc = self._lane_accel(i, lane, occupancy)
         follower, f_gap = None, math.inf
+        me = int(self.aid[i])
         # followers on the target lane and on the connectors feeding it
         behind = [(occ, occ.s) for occ in occupancy.get(lane, ())]
         for pred in self.town.lanes[lane].predecessors:
             length = self.table.length[pred]
             behind += [(occ, occ.s - length) for occ in occupancy.get(pred, ())]
         for occ, s_occ in behind:
-            if occ.key == i or s_occ > self.s[i]:
+            if occ.key == me or s_occ > self.s[i]:
                 continue
             d = self.s[i] - s_occ - (occ.length + self.length[i]) / 2
             if d < f_gap:
                 follower, f_gap = occ, d
         if follower is None:
             return new_acc, 0.0, True
-        if f_gap < 2.0 or (follower.key < 0 and f_gap < 8.0):
+        if f_gap < cfg.min_follower_gap_m or (
+            follower.key == EGO_ID and f_gap < cfg.min_ego_follower_gap_m
+        ):
             return new_acc, 0.0, False
         fv = follower.v
         after = float(
@@ -773,18 +748,14 @@ class Traffic:
                 np.array([max(fv, 8.0)]),
                 np.array([f_gap]),
                 np.array([fv - self.v[i]]),
-                2.5,
-                3.0,
-                1.5,
-                2.0,
+                FOLLOWER_IDM,
             )[0]
         )
-        return new_acc, after, after > -3.0
+        return new_acc, after, after > -cfg.mobil_safe_decel_mps2
 
-    def _bookkeeping(
-        self, drive: np.ndarray, dt: float, t: float, ego_xy: np.ndarray
-    ) -> None:
-        self.ego_xy = ego_xy
+    def _bookkeeping(self, drive: np.ndarray, dt: float) -> None:
+        cfg = self.cfg
+        ego = self._ego
         still = self.v[drive] < 0.1
         self.still_s[drive] = np.where(still, self.still_s[drive] + dt, 0.0)
         # standing behind a static obstacle, directly or at the end of a queue
@@ -800,32 +771,44 @@ class Traffic:
             behind_static, self.static_wait_s[drive] + dt, 0.0
         )
         # such a car leaves the road (a background one comes back elsewhere)
-        for i in drive[self.static_wait_s[drive] > STATIC_WAIT_RESPAWN_S]:
+        for i in drive[self.static_wait_s[drive] > cfg.static_wait_respawn_s]:
             self._respawn(int(i))
-        for i in drive[self.still_s[drive] > JUNCTION_STUCK_RESPAWN_S]:
+        for i in drive[self.still_s[drive] > cfg.junction_stuck_respawn_s]:
             i = int(i)
-            if self.blocker[i] == self.ego_id and self._head_on(i):
-                self._respawn(
-                    i
-                )  # deadlock breaker: it faced the ego in its lane too long
+            if self.mode[i] == VehicleMode.FREE:
+                continue
+            if self.blocker[i] == EGO_ID and self._head_on(i):
+                # deadlock breaker: it faced the ego in its lane too long
+                self._respawn(i)
                 continue
             if not self.background[i]:
                 continue
             lane = self.town.lanes[int(self.lane[i])]
             at_red = lane.id in self.town.signal_of_lane
-            limit = JUNCTION_STUCK_RESPAWN_S if lane.is_connector else STUCK_RESPAWN_S
-            if self.still_s[i] > limit and not (at_red and self.still_s[i] < 90.0):
-                far = np.hypot(self.x[i] - ego_xy[0], self.y[i] - ego_xy[1]) > 25.0
+            limit = (
+                cfg.junction_stuck_respawn_s
+                if lane.is_connector
+                else cfg.stuck_respawn_s
+            )
+            if self.still_s[i] > limit and not (
+                at_red and self.still_s[i] < cfg.red_wait_max_s
+            ):
+                far = (
+                    math.hypot(self.x[i] - ego.x_m, self.y[i] - ego.y_m)
+                    > cfg.respawn_far_m
+                )
                 # facing the ego head-on (it borrowed our lane) too long: leave
-                if far or lane.is_connector or self.blocker[i] == self.ego_id:
+                if far or lane.is_connector or self.blocker[i] == EGO_ID:
                     self._respawn(i)
 
     def _head_on(self, i: int) -> bool:
         """Whether the ego faces vehicle ``i`` (heading roughly opposite)."""
-        dx, dy = self.ego_xy[0] - self.x[i], self.ego_xy[1] - self.y[i]
-        return math.hypot(dx, dy) < 30.0 and abs(
-            float(wrap_angle(self.ego_yaw - self.yaw[i]))
-        ) > math.radians(120)
+        ego = self._ego
+        dx, dy = ego.x_m - self.x[i], ego.y_m - self.y[i]
+        return (
+            math.hypot(dx, dy) < self.cfg.head_on_m
+            and abs(float(wrap_angle(ego.yaw_rad - self.yaw[i]))) > self.cfg.head_on_rad
+        )
 
     # -- spawning --------------------------------------------------------------
     def spawn_point(
@@ -833,10 +816,11 @@ class Traffic:
         others: np.ndarray,
         ego_xy: np.ndarray,
         min_ego_m: float,
-        clearance_m: float = 12.0,
+        clearance_m: float | None = None,
         tries: int = 60,
     ) -> tuple[int, float] | None:
         """A random free spot on a driving lane, away from ``others`` and the ego."""
+        clearance_m = self.cfg.spawn_clearance_m if clearance_m is None else clearance_m
         lanes = [
             lane
             for lane in self.town.lanes
@@ -872,7 +856,9 @@ class Traffic:
         if not background:
             return
         spot = self.spawn_point(
-            np.vstack((self.positions(), self.extra_xy)), self.ego_xy, 60.0
+            np.vstack((self.positions(), self._avoid_xy)),
+            np.array([self._ego.x_m, self._ego.y_m]),
+            self.cfg.respawn_min_ego_m,
         )
         if spot is None:
             return

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from schemas.common import EGO_ID, ActorFlag, VehicleMode
 from schemas.route import RouteSpec
 from schemas.sim import ActorKind, SignalState
 from services.driving.corridor import footprints
@@ -25,6 +26,13 @@ from services.driving.kinematics import (
     bicycle_step,
 )
 from services.driving.lane_table import LaneTable
+from services.driving.right_of_way import (
+    Occupancy,
+    Occupant,
+    add_occupant,
+    distance_to_stop_line,
+    stopped_at_line,
+)
 from services.driving.road import Town
 from services.driving.route import PlannedRoute, plan_route
 from services.sim.scoring import (
@@ -38,7 +46,7 @@ from services.sim.world.physics import Physics
 from services.sim.world.scenarios import Scenario, build_scenario
 from services.sim.world.sensors import Scene, SensorRig, SensorSpec
 from services.sim.world.towns import load_town
-from services.sim.world.traffic import FLAG_STATIC, Occupant, Traffic, VehicleMode
+from services.sim.world.traffic import EgoPose, Traffic, TrafficConfig, TrafficInputs
 
 __all__ = [
     "Control",
@@ -50,8 +58,8 @@ __all__ = [
     "WorldEvent",
 ]
 
-EGO_ID = 1
-"""Actor id of the ego."""
+EGO_CLAIM_MPS = 1.0
+"""A moving ego claims the junction it approaches: NPCs treat it as granted."""
 DISTANCE_LIGHT_M = 15.0
 """Red lights whose stop line is this close are checked (LB1.0 RunningRedLightTest)."""
 STOP_PROXIMITY_M = 50.0
@@ -70,6 +78,8 @@ class WorldConfig:
     sensors: SensorSpec = field(default_factory=SensorSpec)
     parked_fraction: float = 0.35
     """Share of kerb parking spots holding a car."""
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    """How NPC vehicles drive."""
 
 
 @dataclass(frozen=True)
@@ -162,7 +172,13 @@ class World:
         start = self.route.dense[0]
         self.ego = Ego(float(start[0]), float(start[1]), self.route.heading_at(0.5))
         self._prev_pose = (self.ego.x, self.ego.y, self.ego.yaw)
-        self.traffic = Traffic(self.town, self.table, rng_traffic, self._new_id)
+        self.traffic = Traffic(
+            self.town,
+            self.table,
+            rng_traffic,
+            self._new_id,
+            config=self.config.traffic,
+        )
         self.peds = Pedestrians(self.town, rng_peds)
         self.props: list[dict] = []
         self._static_dirty = True
@@ -177,6 +193,8 @@ class World:
         self._connector_runs = self._connector_marks()
         self._next_conn = self._next_connector_of_lane()
         self.ego_lane, self.ego_s = -1, 0.0
+        self._ego_stopped_at = math.nan
+        """When the ego stopped at the stop line of its lane (NaN: not yet)."""
         self._locate_ego()
         self.scenarios: list[Scenario] = [
             build_scenario(s, i) for i, s in enumerate(spec.scenarios)
@@ -208,12 +226,59 @@ class World:
         self._next_aid += 1
         return self._next_aid
 
-    def spawn_vehicle(self, lane: int, s: float, **kwargs) -> int:
-        """Place a (scenario) vehicle; returns its traffic slot."""
-        slot = self.traffic.add(self._new_id(), lane, s, **kwargs)
-        if kwargs.get("flags", 0) & FLAG_STATIC:
+    def spawn_vehicle(
+        self,
+        lane: int,
+        s: float,
+        *,
+        v: float = 0.0,
+        flags: ActorFlag | None = None,
+        mode: VehicleMode = VehicleMode.DRIVE,
+        lateral_m: float = 0.0,
+    ) -> int:
+        """Place a (scenario) vehicle on ``lane`` at ``s``; returns its actor id."""
+        aid = self._new_id()
+        self.traffic.add(aid, lane, s, v=v, flags=flags, mode=mode, lateral_m=lateral_m)
+        if flags is not None and flags & ActorFlag.STATIC:
             self._static_dirty = True
-        return slot
+        return aid
+
+    def _slot(self, aid: int) -> int | None:
+        return self.traffic.slot_of(aid)
+
+    def override_speed(self, aid: int, speed_mps: float | None) -> None:
+        """Cap a vehicle's desired speed (None: back to its lane's limit)."""
+        slot = self._slot(aid)
+        if slot is not None:
+            self.traffic.override_speed(slot, speed_mps)
+
+    def override_accel(self, aid: int, accel_mps2: float | None) -> None:
+        """Impose a vehicle's acceleration (None: back to car following)."""
+        slot = self._slot(aid)
+        if slot is not None:
+            self.traffic.override_accel(slot, accel_mps2)
+
+    def release(self, aid: int) -> None:
+        """Let a parked or stalled vehicle drive on."""
+        slot = self._slot(aid)
+        if slot is not None:
+            self.traffic.release(slot)
+            self._static_dirty = True
+
+    def set_route(self, aid: int, lanes: list[int]) -> None:
+        """Make a vehicle take ``lanes`` next."""
+        slot = self._slot(aid)
+        if slot is not None:
+            self.traffic.set_route(slot, lanes)
+
+    def vehicle_speed(self, aid: int) -> float | None:
+        """A vehicle's speed (None once it has left the world)."""
+        slot = self._slot(aid)
+        return None if slot is None else float(self.traffic.v[slot])
+
+    @property
+    def ego_speed_mps(self) -> float:
+        return self.ego.v
 
     def spawn_walker_scripted(
         self,
@@ -255,7 +320,7 @@ class World:
     def _update_statics(self) -> None:
         """Tell traffic which actors are static obstacles and which lanes they block."""
         tr = self.traffic
-        static = np.flatnonzero(tr.active & ((tr.flags & FLAG_STATIC) != 0))
+        static = np.flatnonzero(tr.active & ((tr.flags & ActorFlag.STATIC) != 0))
         tr.static_ids = {int(tr.aid[i]) for i in static} | {
             int(p["id"]) for p in self.props
         }
@@ -270,9 +335,14 @@ class World:
         tr.blocked_lanes = blocked
 
     def spot_free(self, lane: int, s: float, clearance_m: float) -> bool:
-        """Whether nothing stands within ``clearance_m`` of a lane position."""
+        """Whether no actor (the ego, vehicles, walkers, props) stands within
+        ``clearance_m`` of a lane position (buildings beside the road do not
+        count: the lane itself is clear of them)."""
         p = self.town.lanes[lane].position(s)
-        return self.physics.free(float(p[0]), float(p[1]), clearance_m)
+        others = self._all_xy()
+        return bool(
+            np.min(np.hypot(others[:, 0] - p[0], others[:, 1] - p[1])) >= clearance_m
+        )
 
     def _all_xy(self) -> np.ndarray:
         parts = [self.traffic.positions(), np.array([[self.ego.x, self.ego.y]])]
@@ -299,7 +369,7 @@ class World:
                     0,
                     0.0,
                     mode=VehicleMode.PARKED,
-                    flags=FLAG_STATIC,
+                    flags=ActorFlag.STATIC,
                     pose=(x, y, yaw),
                     length=float(rng.uniform(4.2, 4.9)),
                 )
@@ -385,14 +455,18 @@ class World:
 
     # -- per-tick pieces ---------------------------------------------------------------
     def _signal_states(self) -> np.ndarray:
-        states = np.array(
-            [int(g.state_at(self.t)) for g in self.town.signal_groups], dtype=np.uint8
-        )
+        """Lamp state of every group now (forced phases included); also notes
+        how long each keeps its state in ``self._signal_left``."""
+        groups = self.town.signal_groups
+        states = np.array([int(g.state_at(self.t)) for g in groups], dtype=np.uint8)
+        left = np.array([g.time_to_change_s(self.t) for g in groups], dtype=np.float64)
         for gid, (state, until) in list(self._forced.items()):
             if self.t < until:
                 states[gid] = int(state)
+                left[gid] = until - self.t
             else:
                 del self._forced[gid]
+        self._signal_left = left
         return states
 
     def _locate_ego(self) -> None:
@@ -400,10 +474,24 @@ class World:
         found = self.town.locate(
             self.ego.x, self.ego.y, self.ego.yaw, near=self._near_ego
         )
+        lane = -1 if found is None else found[0]
+        if lane != self.ego_lane:
+            self._ego_stopped_at = math.nan
         if found is None:
             self.ego_lane, self.ego_s = -1, 0.0
-        else:
-            self.ego_lane, self.ego_s = found[0], found[1]
+            return
+        self.ego_lane, self.ego_s = found[0], found[1]
+        if (
+            math.isnan(self._ego_stopped_at)
+            and self.ego_lane in self.town.stop_of_lane
+            and stopped_at_line(
+                self.ego.v,
+                distance_to_stop_line(
+                    self.town, self.ego_lane, self.ego_s, self.ego.length
+                ),
+            )
+        ):
+            self._ego_stopped_at = self.t
 
     def _post_boxes(self) -> np.ndarray:
         posts = [lamp[:2] for g in self.town.signal_groups for lamp in g.lamps]
@@ -505,43 +593,28 @@ class World:
             "slots": idx,
         }
 
-    def _occupancy(self) -> dict[int, list[Occupant]]:
+    def _occupancy(self) -> Occupancy:
         tr = self.traffic
-        occ: dict[int, list[Occupant]] = {}
+        occ: Occupancy = {}
         idx = np.flatnonzero(tr.active & (tr.lane >= 0))
-        lanes = self.town.lanes
-        for i in idx:
-            lane_id = int(tr.lane[i])
-            here = Occupant(
-                int(i),
-                float(tr.s[i]),
-                float(tr.v[i]),
-                float(tr.length[i]),
-                next_lane=int(tr.path[i, 0]),
-            )
-            occ.setdefault(lane_id, []).append(here)
-            # a car changing lanes still fills the lane it is leaving
-            lateral = float(tr.lateral[i])
-            if abs(lateral) > 1.0:
-                lane = lanes[lane_id]
-                side, same = (
-                    (lane.left_id, lane.left_same_direction)
-                    if lateral > 0
-                    else (lane.right_id, lane.right_same_direction)
-                )
-                if side >= 0 and same:
-                    occ.setdefault(side, []).append(here)
+        lateral = tr.lateral[idx].tolist()
+        for here, off in zip(tr.occupants(idx), lateral, strict=True):
+            add_occupant(occ, self.town, here, off)
         if self.ego_lane >= 0:
-            nxt = self._next_conn.get(self.ego_lane, -1)
-            occ.setdefault(self.ego_lane, []).append(
+            e = self.ego
+            add_occupant(
+                occ,
+                self.town,
                 Occupant(
-                    -1,
+                    EGO_ID,
+                    self.ego_lane,
                     self.ego_s,
-                    self.ego.v,
-                    self.ego.length,
-                    priority=self.ego.v > 1.0,
-                    next_lane=nxt,
-                )
+                    e.v,
+                    e.length,
+                    next_lane=self._next_conn.get(self.ego_lane, -1),
+                    granted=e.v > EGO_CLAIM_MPS,
+                    stopped_at_s=self._ego_stopped_at,
+                ),
             )
         return occ
 
@@ -582,12 +655,22 @@ class World:
             actors["length"],
             actors["width"],
         )
-        occupancy = self._occupancy()
-        ego_xy = np.array([self.ego.x, self.ego.y])
-        if self.peds.walkers:
-            self.traffic.extra_xy = self.peds.states()[:, :2]
-        self.traffic.ego_yaw = self.ego.yaw
-        self.traffic.step(dt, self.t, feet, occupancy, self._signals, ego_xy)
+        e = self.ego
+        avoid = [self.peds.states()[:, :2]] if self.peds.walkers else []
+        if self.props:
+            avoid.append(np.array([[p["x"], p["y"]] for p in self.props]))
+        self.traffic.step(
+            TrafficInputs(
+                dt_s=dt,
+                t_s=self.t,
+                feet=feet,
+                occupancy=self._occupancy(),
+                signal_states=self._signals,
+                signal_left_s=self._signal_left,
+                ego=EgoPose(e.x, e.y, e.yaw, e.v),
+                avoid_xy=np.vstack(avoid) if avoid else np.zeros((0, 2)),
+            )
+        )
         vehicles = np.column_stack(
             (actors["x"], actors["y"], actors["yaw"], actors["v"])
         )[np.isin(actors["kinds"], (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))]
@@ -800,7 +883,7 @@ class World:
             np.float32
         )
         flags = np.concatenate(
-            (tr.flags[slots], np.zeros(n_walk), np.full(n_prop, FLAG_STATIC))
+            (tr.flags[slots], np.zeros(n_walk), np.full(n_prop, int(ActorFlag.STATIC)))
         ).astype(np.uint8)
         next_lanes = np.concatenate(
             (tr.path[slots, 0], np.full(n_walk + n_prop, -1))

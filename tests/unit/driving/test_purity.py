@@ -21,6 +21,8 @@ FORBIDDEN = ("pymunk", "PIL", "services.sim.world.world", "zenoh")
         "services.driving.control",
         "services.driving.route",
         "services.driving.lane_table",
+        "services.driving.right_of_way",
+        "services.driving.geometry",
     ],
 )
 def test_module_imports_no_world_no_transport(module: str) -> None:

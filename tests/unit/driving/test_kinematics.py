@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from services.driving.kinematics import (
+    IDMParams,
     bicycle_step,
     idm_accel,
     pure_pursuit_steer,
@@ -71,10 +72,7 @@ def test_idm_free_road_and_standstill() -> None:
         np.array([10.0]),
         np.array([np.inf]),
         np.array([0.0]),
-        2.0,
-        3.0,
-        1.5,
-        2.0,
+        IDMParams(2.0, 3.0, 1.5, 2.0),
     )
     assert acc[0] == pytest.approx(2.0)  # a_max from standstill on a free road
     acc = idm_accel(
@@ -82,10 +80,7 @@ def test_idm_free_road_and_standstill() -> None:
         np.array([10.0]),
         np.array([np.inf]),
         np.array([0.0]),
-        2.0,
-        3.0,
-        1.5,
-        2.0,
+        IDMParams(2.0, 3.0, 1.5, 2.0),
     )
     assert acc[0] == pytest.approx(0.0, abs=1e-9)  # at desired speed
 
@@ -99,10 +94,7 @@ def test_idm_equilibrium_gap_gives_zero_acceleration() -> None:
         np.array([v0]),
         np.array([s_eq]),
         np.array([0.0]),
-        a,
-        b,
-        headway,
-        s0,
+        IDMParams(a, b, headway, s0),
     )
     assert acc[0] == pytest.approx(0.0, abs=1e-9)
 
@@ -113,10 +105,7 @@ def test_idm_brakes_hard_when_closing_on_a_stopped_car() -> None:
         np.array([10.0]),
         np.array([8.0]),
         np.array([10.0]),
-        2.0,
-        3.0,
-        1.5,
-        2.0,
+        IDMParams(2.0, 3.0, 1.5, 2.0),
     )
     assert acc[0] == pytest.approx(-8.0)  # clipped at the emergency limit
 

@@ -1,0 +1,183 @@
+"""The expert's decisions in constructed scenes: signals, stop signs, right
+of way, car following and passing a blocker."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from schemas.common import ActorFlag, VehicleMode
+from schemas.route import RouteSpec, TrafficSpec
+from schemas.sim import SignalState
+from services.driving import map_codec
+from services.sim import adapters
+from services.sim.expert import Expert
+from services.sim.world.world import World
+
+NO_TRAFFIC = TrafficSpec(vehicles=0, pedestrians=0, parked=0)
+
+
+def scene(town: str, path: list[str], start_frac: float, end_frac: float = 0.6):
+    spec = RouteSpec(
+        id=f"{town}-scene",
+        town=town,
+        path=path,
+        start_frac=start_frac,
+        end_frac=end_frac,
+        traffic=NO_TRAFFIC,
+    )
+    world = World(spec, seed=0)
+    expert = Expert(map_codec.town_from_map(map_codec.map_data(world.town)))
+    return world, expert
+
+
+def drive(world: World, expert: Expert, seconds: float, log: list | None = None):
+    """Run the closed loop; ``log`` collects (t, reason, speed, progress)."""
+    for _ in range(int(seconds / world.dt)):
+        if world.ended:
+            break
+        world.step(expert.act(adapters.world_truth(world, world.truth())))
+        if log is not None:
+            log.append((world.t, expert.debug.reason, world.ego.v, world.progress_m))
+
+
+def infractions(world: World) -> list[str]:
+    return [str(i.kind) for i in world.scorer.infractions]
+
+
+def _our_group(world: World) -> int:
+    town = world.town
+    lane = next(lane for lane in world.route.lane_ids if lane in town.signal_of_lane)
+    return town.signal_of_lane[lane]
+
+
+def _leads_to(town, connector: int, node: str) -> bool:
+    return town.lanes[town.lanes[connector].successors[0]].to_node == node
+
+
+def test_waits_at_a_red_light_and_crosses_on_green() -> None:
+    world, expert = scene("town02", ["a2", "b2", "c2"], 0.5)
+    town = world.town
+    ours = town.signal_groups[_our_group(world)]
+    cross = next(
+        g
+        for g in town.signal_groups
+        if g.junction_id == ours.junction_id and g.green_start_s != ours.green_start_s
+    )
+    world.force_green(cross.id, 20.0)
+    log: list = []
+    drive(world, expert, 18.0, log)
+    assert log[-1][1] == "red light" and world.ego.v < 0.05
+    stop_line = world.route.lane_ids[0]
+    assert world.ego_lane == stop_line  # it stands before the junction
+    world.force_green(ours.id, 30.0)
+    drive(world, expert, 15.0)
+    assert world.town.lanes[world.ego_lane].road_id != town.lanes[stop_line].road_id
+    assert "red_light" not in infractions(world)
+
+
+def test_stops_for_a_yellow_it_can_stop_for_but_not_for_one_it_cannot() -> None:
+    world, expert = scene("town02", ["a2", "b2", "c2"], 0.5)
+    group = _our_group(world)
+    world.force_green(group, 60.0)
+    drive(world, expert, 1.0)
+    truth = adapters.world_truth(world, world.truth())
+    states = truth.signal_states.copy()
+    states[group] = int(SignalState.YELLOW)
+    lane = world.town.lanes[world.route.lane_ids[0]]
+
+    def ego_at(front_m: float, speed_mps: float):
+        x, y = lane.position(lane.stop_s_m - front_m - truth.ego.length_m / 2)
+        ego = truth.ego.model_copy(
+            update={"x_m": float(x), "y_m": float(y), "speed_mps": speed_mps}
+        )
+        return truth.model_copy(update={"signal_states": states, "ego": ego})
+
+    expert.act(ego_at(16.0, 8.0))  # 8 m/s stops in 8 m at 4 m/s^2
+    assert expert.debug.reason == "yellow light"
+    # 10 m/s and 6 m before the line: too late to stop, go on
+    control = expert.act(ego_at(6.0, 10.0))
+    assert expert.debug.reason != "yellow light" and control.brake == 0.0
+
+
+def test_stops_fully_at_a_stop_sign_then_goes() -> None:
+    world, expert = scene("town06", ["b2", "a2", "a3"], 0.6)
+    log: list = []
+    drive(world, expert, 25.0, log)
+    reasons = [r for _, r, _, _ in log]
+    assert "stop sign" in reasons and "stop sign wait" in reasons
+    waited = [v for _, r, v, _ in log if r == "stop sign wait"]
+    assert min(waited) < 0.05
+    assert "stop_infraction" not in infractions(world)
+    assert world.progress_m > world.route.length_m * 0.5
+
+
+def test_yields_to_a_car_on_the_major_road_then_turns() -> None:
+    world, expert = scene("town06", ["b2", "a2", "a1"], 0.75)
+    town = world.town
+    # a car on the major road from a3, going straight on towards a1
+    major = town.road_between("a3", "a2").lanes_towards("a2")[0]
+    straight = next(c for c in town.lanes[major].successors if _leads_to(town, c, "a1"))
+    lane = town.lanes[major]
+    car = world.spawn_vehicle(major, lane.length - 60.0, v=8.0)
+    world.set_route(car, [straight])
+    log: list = []
+    drive(world, expert, 30.0, log)
+    reasons = [r for _, r, _, _ in log]
+    assert "yield" in reasons
+    # it went only once the car had gone by, and without touching it
+    assert not [k for k in infractions(world) if k.startswith("collisions")]
+    assert world.progress_m > world.route.length_m * 0.5
+
+
+def test_a_left_turner_waits_for_oncoming_traffic_on_green() -> None:
+    world, expert = scene("town02", ["a2", "b2", "b3"], 0.55)
+    town = world.town
+    world.force_green(_our_group(world), 60.0)
+    oncoming = town.road_between("c2", "b2").lanes_towards("b2")[0]
+    straight = next(
+        c for c in town.lanes[oncoming].successors if _leads_to(town, c, "a2")
+    )
+    lane = town.lanes[oncoming]
+    for k in range(2):
+        car = world.spawn_vehicle(oncoming, lane.length - 50.0 - 25.0 * k, v=9.0)
+        world.set_route(car, [straight])
+    log: list = []
+    drive(world, expert, 30.0, log)
+    assert "yield" in [r for _, r, _, _ in log]
+    assert not [k for k in infractions(world) if k.startswith("collisions")]
+    assert world.progress_m > world.route.length_m * 0.5
+
+
+def test_follows_a_slow_car_at_a_distance() -> None:
+    world, expert = scene("town01", ["w", "s"], 0.05, 0.9)
+    lane_id = world.route.lane_ids[0]
+    s = world.town.lanes[lane_id].centre.project(world.ego.x, world.ego.y)[0]
+    car = world.spawn_vehicle(lane_id, s + 40.0, v=5.0)
+    world.override_speed(car, 5.0)
+    log: list = []
+    drive(world, expert, 40.0, log)
+    assert log[-1][1] == f"following {car}"
+    assert abs(world.ego.v - 5.0) < 0.8
+    truth = world.truth()
+    gap = np.hypot(*(truth.states[0, :2] - np.array([world.ego.x, world.ego.y])))
+    assert 8.0 < gap < 25.0
+    assert not infractions(world)
+
+
+def test_passes_a_broken_down_car_through_the_free_oncoming_lane() -> None:
+    world, expert = scene("town01", ["w", "s"], 0.05, 0.5)
+    lane_id = world.route.lane_ids[0]
+    s = world.town.lanes[lane_id].centre.project(world.ego.x, world.ego.y)[0]
+    world.spawn_vehicle(
+        lane_id,
+        s + 60.0,
+        flags=ActorFlag.STATIC | ActorFlag.HAZARD,
+        mode=VehicleMode.PARKED,
+    )
+    passing = []
+    for _ in range(int(40.0 / world.dt)):
+        world.step(expert.act(adapters.world_truth(world, world.truth())))
+        passing.append(expert.debug.passing)
+    assert any(passing)
+    assert world.progress_m > 80.0
+    assert not [k for k in infractions(world) if k.startswith("collisions")]
