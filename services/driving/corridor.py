@@ -11,6 +11,7 @@ expert driver both use it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -21,8 +22,10 @@ from services.driving.lane_table import LaneTable
 __all__ = [
     "PREDICTION_HORIZONS_S",
     "SAMPLE_Q_M",
+    "BoxHit",
     "Footprints",
     "PathHits",
+    "box_path_hits",
     "footprints",
     "path_hits",
     "predict_along_lanes",
@@ -57,6 +60,9 @@ SAMPLE_Q_M = np.array(
 
 PREDICTION_TOLERANCE_S = 0.8
 """How close in time a predicted footprint and a driver's arrival must be."""
+CLOSING_M = 0.05
+"""Within the margin already, a box may go on as long as it comes no
+closer than this (and never touches)."""
 PREDICTION_HORIZONS_S = (1.0, 2.0)
 """How far ahead moving actors' footprints are predicted [s]."""
 
@@ -101,27 +107,136 @@ def footprints(
     length: np.ndarray,
     width: np.ndarray,
     time_s: np.ndarray | None = None,
+    cover_excess_m: float | None = None,
 ) -> Footprints:
-    """Cover each oriented box with circles of radius ``width / 2`` (ends flush).
+    """Cover each oriented box with circles.
 
-    ``time_s`` (one per box) marks predicted boxes: how far ahead they are.
+    By default the circles have radius ``width / 2`` with the ends flush
+    (cheap; the box corners stick out by 0.2 widths). With
+    ``cover_excess_m`` the circles cover the whole box, corners included,
+    and stick out sideways by at most that much. ``time_s`` (one per box)
+    marks predicted boxes: how far ahead they are.
     """
     n = len(x)
     if n == 0:
         return Footprints.empty()
-    per = np.maximum(1, np.ceil(length / np.maximum(width, 0.1)).astype(int))
+    half_w = np.maximum(width, 0.3) / 2
+    if cover_excess_m is None:
+        per = np.maximum(1, np.ceil(length / np.maximum(width, 0.1)).astype(int))
+    else:
+        # a circle of radius hw + e covers a box slice 2 sqrt((hw+e)^2 - hw^2) long
+        piece = 2.0 * np.sqrt((half_w + cover_excess_m) ** 2 - half_w**2)
+        per = np.maximum(1, np.ceil(length / piece).astype(int))
     total = int(per.sum())
     owner_idx = np.repeat(np.arange(n), per)
     k = np.arange(total) - np.repeat(np.cumsum(per) - per, per)
-    span = np.maximum(length - width, 0.0)[owner_idx]
-    frac = np.where(per[owner_idx] > 1, k / np.maximum(per[owner_idx] - 1, 1), 0.5)
-    along = -span / 2 + frac * span
+    if cover_excess_m is None:
+        span = np.maximum(length - width, 0.0)[owner_idx]
+        frac = np.where(per[owner_idx] > 1, k / np.maximum(per[owner_idx] - 1, 1), 0.5)
+        along = -span / 2 + frac * span
+        radii = half_w[owner_idx]
+    else:
+        slice_m = (length / per)[owner_idx]
+        along = -length[owner_idx] / 2 + slice_m * (k + 0.5)
+        radii = np.hypot(half_w[owner_idx], slice_m / 2)
     c, s = np.cos(yaw)[owner_idx], np.sin(yaw)[owner_idx]
     centres = np.column_stack((x[owner_idx] + along * c, y[owner_idx] + along * s))
-    radii = np.maximum(width, 0.3)[owner_idx] / 2
     vel = np.column_stack((speed * np.cos(yaw), speed * np.sin(yaw)))[owner_idx]
     times = None if time_s is None else np.asarray(time_s, dtype=np.float64)[owner_idx]
     return Footprints(centres, radii, ids[owner_idx], vel, times)
+
+
+@dataclass(frozen=True)
+class BoxHit:
+    """The first footprint a driver's swept box meets along its track."""
+
+    gap_m: float
+    """Distance it can still drive before touching it (inf: clear)."""
+    owner: int
+    """Actor id of what it meets (-1: clear)."""
+    speed_along_mps: float
+    """That actor's speed along the track there."""
+
+
+def box_path_hits(
+    track: np.ndarray,
+    q: np.ndarray,
+    half_length_m: float,
+    half_width_m: float,
+    feet: Footprints,
+    self_id: int,
+    speed_mps: float,
+    margin_m: float = 0.0,
+    ignore: np.ndarray | None = None,
+) -> BoxHit:
+    """Sweep a driver's box (centre poses ``track`` (K, 3) x, y, yaw at
+    distances ``q`` (K,) ahead, ``q[0] = 0`` being where it is) against
+    footprint circles, with ``margin_m`` to spare on every side.
+
+    The box follows the track's headings, so its corners swing out in a
+    turn as the real car's do. Predicted circles count only where the
+    driver arrives about when the other is predicted there; circles behind
+    the driver and ``ignore`` ones (C,) are left out.
+    """
+    clear = BoxHit(math.inf, -1, 0.0)
+    if len(feet.radii) == 0 or len(track) == 0:
+        return clear
+    cand = feet.owner != self_id
+    if ignore is not None:
+        cand &= ~ignore
+    x0, y0, yaw0 = track[0]
+    rel0 = feet.centres - (x0, y0)
+    ahead0 = rel0[:, 0] * math.cos(yaw0) + rel0[:, 1] * math.sin(yaw0)
+    cand &= ahead0 > -half_length_m
+    reach = float(q[-1]) + half_length_m + 3.0
+    cand &= rel0[:, 0] ** 2 + rel0[:, 1] ** 2 < reach * reach
+    idx = np.flatnonzero(cand)
+    if len(idx) == 0:
+        return clear
+    c = feet.centres[idx]
+    r = feet.radii[idx]
+    cos_t, sin_t = np.cos(track[:, 2])[:, None], np.sin(track[:, 2])[:, None]
+    dx0 = c[None, :, 0] - track[:, 0:1]
+    dy0 = c[None, :, 1] - track[:, 1:2]
+    along = dx0 * cos_t + dy0 * sin_t  # (K, C)
+    side = -dx0 * sin_t + dy0 * cos_t
+    ex = np.maximum(np.abs(along) - half_length_m, 0.0)
+    ey = np.maximum(np.abs(side) - half_width_m, 0.0)
+    room = np.hypot(ex, ey) - r[None, :]  # box to circle, per pose
+    # closer than the margin counts; an actor already inside the margin (the
+    # box squeezes past it) counts only where the box would come closer to
+    # it than it is now, and touching always does
+    owners = feet.owner[idx]
+    _, group = np.unique(owners, return_inverse=True)
+    now = np.full(group.max() + 1, np.inf)
+    np.minimum.at(now, group, room[0])
+    ref = now[group][None, :]
+    inside = (room < margin_m) & ((room < ref - CLOSING_M) | (room < CLOSING_M))
+    if feet.time_s is not None:
+        t_c = feet.time_s[idx]
+        arrive = q[:, None] / max(speed_mps, 1.5)
+        inside &= (t_c[None, :] == 0.0) | (
+            np.abs(arrive - t_c[None, :]) < PREDICTION_TOLERANCE_S
+        )
+    hit_any = inside.any(axis=0)
+    if not hit_any.any():
+        return clear
+    first = np.argmax(inside, axis=0)  # first sample touching each circle
+    cols = np.flatnonzero(hit_any)
+    k = first[cols]
+    prev = np.maximum(k - 1, 0)
+    # from the last free pose, how far the box front is from the circle
+    ahead = np.maximum(along[prev, cols] - half_length_m - r[cols] - margin_m, 0.0)
+    gap = np.where(k == 0, 0.0, np.minimum(q[prev] + ahead, q[k]))
+    best = int(np.argmin(gap))
+    col = cols[best]
+    h = track[k[best], 2]
+    vel = feet.velocity[idx[col]]
+    return BoxHit(
+        float(gap[best]),
+        int(feet.owner[idx[col]]),
+        float(vel[0] * math.cos(h) + vel[1] * math.sin(h)),
+    )
 
 
 def predict_along_lanes(
@@ -134,6 +249,7 @@ def predict_along_lanes(
     length: np.ndarray,
     width: np.ndarray,
     horizons_s: Sequence[float] = PREDICTION_HORIZONS_S,
+    cover_excess_m: float | None = None,
 ) -> Footprints:
     """Footprints of vehicles driving on at their speed along their lanes.
 
@@ -160,6 +276,7 @@ def predict_along_lanes(
         rep(length),
         rep(width),
         time_s=np.tile(h, n),
+        cover_excess_m=cover_excess_m,
     )
 
 
@@ -172,6 +289,7 @@ def predict_straight(
     length: np.ndarray,
     width: np.ndarray,
     horizons_s: Sequence[float] = PREDICTION_HORIZONS_S,
+    cover_excess_m: float | None = None,
 ) -> Footprints:
     """Footprints of actors off the lane graph (walkers, cyclists) moving on
     in a straight line at their speed."""
@@ -195,6 +313,7 @@ def predict_straight(
         rep(length),
         rep(width),
         time_s=np.tile(h, n),
+        cover_excess_m=cover_excess_m,
     )
 
 

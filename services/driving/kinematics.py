@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,7 @@ __all__ = [
     "bicycle_step",
     "idm_accel",
     "look_ahead_speed",
+    "predict_track",
     "pure_pursuit_steer",
     "time_to_cover",
 ]
@@ -185,3 +187,74 @@ def time_to_cover(
     if distance_m <= d_acc:
         return (-v + math.sqrt(v * v + 2 * accel * distance_m)) / accel
     return (v_max - v) / accel + (distance_m - d_acc) / v_max
+
+
+def predict_track(
+    path_xy: np.ndarray,
+    x: float,
+    y: float,
+    yaw: float,
+    speed_mps: float,
+    steer_rad: float,
+    look_ahead_m: Callable[[float, int], float],
+    wheelbase_m: float,
+    max_steer_rad: float,
+    steer_tau_s: float,
+    length_m: float,
+    step_m: float = 0.5,
+) -> np.ndarray:
+    """Where a car following ``path_xy`` (points about 1 m apart, starting
+    near the car) by pure pursuit will actually drive: (K, 3) x, y, yaw
+    every ``step_m`` for ``length_m``, starting at the car.
+
+    The car keeps ``speed_mps`` (at least 1 m/s) and its steering follows
+    the pure-pursuit command with the actuator's lag, so the track shows
+    the corner it cuts. ``look_ahead_m(speed, index)`` gives the look-ahead
+    for a projection on path point ``index``.
+    """
+    v = max(speed_mps, 1.0)
+    n_path = len(path_xy)
+    px = path_xy[:, 0].tolist()
+    py = path_xy[:, 1].tolist()
+    seg = np.hypot(*np.diff(path_xy, axis=0).T) if n_path > 1 else np.zeros(0)
+    cum = np.concatenate(([0.0], np.cumsum(seg))).tolist()
+    steps = max(int(length_m / step_m), 1)
+    out = np.empty((steps + 1, 3))
+    out[0] = (x, y, yaw)
+    delta = steer_rad
+    lag = min((step_m / v) / max(steer_tau_s, 1e-3), 1.0)
+    half_wb = wheelbase_m / 2.0
+    j = 0
+    for k in range(1, steps + 1):
+        # projection: the nearest path point, searching forwards
+        best = (x - px[j]) ** 2 + (y - py[j]) ** 2
+        while j + 1 < n_path:
+            d = (x - px[j + 1]) ** 2 + (y - py[j + 1]) ** 2
+            if d > best:
+                break
+            best, j = d, j + 1
+        ld = look_ahead_m(v, j)
+        target_s = cum[j] + ld
+        t = j
+        while t + 1 < n_path and cum[t + 1] < target_s:
+            t += 1
+        if t + 1 < n_path:
+            f = (target_s - cum[t]) / max(cum[t + 1] - cum[t], 1e-9)
+            tx = px[t] + f * (px[t + 1] - px[t])
+            ty = py[t] + f * (py[t + 1] - py[t])
+        else:
+            tx, ty = px[-1], py[-1]
+        dx, dy = tx - x, ty - y
+        alpha = math.atan2(dy, dx) - yaw
+        alpha = (alpha + math.pi) % (2.0 * math.pi) - math.pi
+        dist = max(math.hypot(dx, dy), 1.0)
+        want = math.atan(2.0 * math.sin(alpha) / dist * wheelbase_m)
+        want = min(max(want, -max_steer_rad), max_steer_rad)
+        delta += (want - delta) * lag
+        beta = math.atan(0.5 * math.tan(delta))
+        heading = yaw + beta
+        x += step_m * math.cos(heading)
+        y += step_m * math.sin(heading)
+        yaw += step_m * math.sin(beta) / half_wb
+        out[k] = (x, y, yaw)
+    return out

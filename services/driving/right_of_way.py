@@ -17,7 +17,9 @@ Who goes first (:func:`has_priority`): a red-light runner before anyone
 (it will not yield); at signals, a car its light lets through before a
 left turner crossing its path; at all-way stops, whoever stopped first; at
 minor-stop, priority and merge junctions, the major road before the minor
-ones. A driver holding a grant keeps it, and everyone yields to it.
+ones. A driver holding a grant keeps it, and everyone yields to it; one
+with priority that has long stood without a grant (held by its exit, say)
+claims nothing, so the others are not held by it in turn.
 
 Both sides of every encounter evaluate the same functions on the same
 plain values (:class:`Occupant` per lane), so an NPC and the expert can
@@ -84,6 +86,9 @@ class RightOfWayConfig:
     """A left turner this close to the line may clear on a fresh yellow [m]."""
     left_clear_yellow_s: float = 2.5
     """Yellow time that must remain for a left turner to clear [s]."""
+    stale_claim_s: float = 5.0
+    """A driver with priority that has stood this long without a grant is
+    held by something else (its exit, a pedestrian): it claims nothing."""
 
 
 STOP_SPEED_MPS = 0.05
@@ -113,6 +118,8 @@ class Occupant:
     """When it stopped at its stop line (all-way stop order), NaN if not."""
     static: bool = False
     """Parked, broken down or stalled: it is not going to move."""
+    standing_s: float = 0.0
+    """How long it has stood still."""
 
 
 Occupancy = dict[int, list[Occupant]]
@@ -240,6 +247,12 @@ def has_priority(
         return True
     junction = town.junctions[town.lanes[my_conn].junction_id]
     control = junction.control
+    if (
+        control is not JunctionControl.ALL_WAY_STOP
+        and other.standing_s > cfg.stale_claim_s
+        and not other.granted
+    ):
+        return False
     if control is JunctionControl.SIGNAL:
         group = town.signal_of_lane.get(other.lane)
         if group is None:
@@ -312,18 +325,20 @@ def may_enter(
     signal_states: np.ndarray,
     occupancy: Occupancy,
     cfg: RightOfWayConfig,
+    ignore: frozenset[int] = frozenset(),
 ) -> Decision:
     """Whether ``me`` (on its approach lane, ``stop_dist_m`` before the stop
     line) may enter connector ``conn_id`` now, as far as other drivers go.
 
     Signals and stop signs are judged apart (:func:`must_stop_for_signal`,
-    :func:`stop_sign_pending`).
+    :func:`stop_sign_pending`). ``ignore`` names actors ``me`` has a plan
+    for (static blockers it will pass), which are no queue to wait behind.
     """
     conn = town.lanes[conn_id]
     junction = town.junctions[conn.junction_id]
     exit_lane = conn.successors[0]
     for occ in occupancy.get(exit_lane, ()):
-        if occ.key == me.key:
+        if occ.key == me.key or occ.key in ignore:
             continue
         if (
             occ.s - occ.length / 2 < me.length + cfg.exit_room_m
@@ -331,6 +346,8 @@ def may_enter(
         ):
             return Decision(False, f"exit blocked by {occ.key}", occ.key)
     for occ in occupancy.get(conn_id, ()):
+        if occ.key in ignore:
+            continue
         if occ.key != me.key and occ.v < cfg.connector_queue_mps:
             return Decision(False, f"queue in the junction ({occ.key})", occ.key)
     approach = town.lanes[me.lane]
@@ -347,8 +364,10 @@ def may_enter(
         t_out = time_to_cover(to_conn + a1 + half + cfg.zone_margin_m, me.v, v_conn)
         v_other = _cap(town, other)
         for occ in occupancy.get(other, ()):
-            if occ.key == me.key or occ.s - occ.length / 2 > b1 + 0.5:
-                continue  # itself, or already past the zone
+            if occ.key == me.key or occ.key in ignore:
+                continue
+            if occ.s - occ.length / 2 > b1 + 0.5:
+                continue  # already past the zone
             if occ.s + occ.length / 2 > b0 - cfg.zone_margin_m:
                 return Decision(
                     False, f"{occ.key} inside conflict zone on {other}", occ.key

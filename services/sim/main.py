@@ -6,7 +6,10 @@ Serves ``sim/admin`` and ``sim/map``; publishes ``sim/sensors``,
 :class:`services.sim.config.SimConfig`, plus ``--set key=value``.
 
 ``lead sim render --town T [--route FILE:ID] --out PNG`` draws a town with
-its lanes, junctions, signals, stop signs, and a route with its triggers.
+its lanes, junctions, signals, stop signs, and a route with its triggers;
+with ``--at T`` it drives the route with the expert to sim time T and draws
+the dynamic scene around the ego: actors with ids and speeds, props,
+signals as they stand, the path the expert means to drive and its reason.
 """
 
 from __future__ import annotations
@@ -70,6 +73,22 @@ def _render(args: argparse.Namespace) -> int:
             print(f"lead sim render: {path}: no route {route_id!r}", file=sys.stderr)
             return EXIT_CONFIG
         town_name, seed = spec.town, spec.town_seed
+        if args.at is not None:
+            from services.sim.render import render_at
+
+            try:
+                out = render_at(
+                    spec,
+                    args.at,
+                    args.out,
+                    seed=args.world_seed,
+                    window_m=args.window_m,
+                )
+            except RouteError as exc:
+                print(f"lead sim render: {path}: {exc}", file=sys.stderr)
+                return EXIT_CONFIG
+            print(out)
+            return 0
         town = load_town(town_name, seed)
         try:
             planned = plan_route(town, spec)
@@ -81,8 +100,11 @@ def _render(args: argparse.Namespace) -> int:
             (planned.position_at(s.trigger_m), s.id or s.type.value)
             for s in spec.scenarios
         ]
-    elif town_name is None:
-        print("lead sim render: give --town or --route", file=sys.stderr)
+    elif town_name is None or args.at is not None:
+        print(
+            "lead sim render: give --town or --route (--at needs --route)",
+            file=sys.stderr,
+        )
         return EXIT_CONFIG
     try:
         town = load_town(town_name, seed)
@@ -124,6 +146,22 @@ def build_render_parser(
     parser.add_argument("--out", type=Path, required=True, help="PNG file to write")
     parser.add_argument(
         "--t-s", type=float, default=0.0, help="sim time for the signal colours"
+    )
+    parser.add_argument(
+        "--at",
+        type=float,
+        default=None,
+        metavar="T",
+        help="drive the route with the expert to sim time T and draw the scene",
+    )
+    parser.add_argument(
+        "--world-seed",
+        type=int,
+        default=0,
+        help="with --at: the world's seed (traffic, walkers), as lead eval --seed",
+    )
+    parser.add_argument(
+        "--window-m", type=float, default=120.0, help="with --at: picture width [m]"
     )
     return parser
 

@@ -10,17 +10,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from schemas.sim import LaneMarking, SignalState
-from services.driving.geometry import offset_polyline
+from schemas.sim import ActorKind, LaneMarking, SignalState
+from services.driving.geometry import box_corners, offset_polyline
 from services.driving.road import Town
 
-__all__ = ["MODE_COLOURS", "ground_raster", "render_town"]
+__all__ = ["MODE_COLOURS", "SceneActor", "ground_raster", "render_scene", "render_town"]
 
 _BG = (92, 118, 80)
 _ASPHALT = (62, 62, 66)
@@ -99,6 +100,29 @@ class _Canvas:
                     self.line(pts[start : i + 1], fill, width_m)
                 start = None
 
+    def text(
+        self,
+        uv: tuple[float, float],
+        text: str,
+        fill: tuple = (255, 255, 255),
+        stroke_width: int = 2,
+    ) -> None:
+        """Outlined text at pixel position ``uv``."""
+        self.draw.text(
+            uv,
+            text,
+            fill=fill,
+            font=ImageFont.load_default(),
+            stroke_width=stroke_width,
+            stroke_fill=(0, 0, 0),
+        )
+
+    def save(self, out: Path | str) -> Path:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self.image.save(out)
+        return out
+
     def dot(
         self, p: np.ndarray, radius_m: float, fill: tuple, outline: tuple | None = None
     ) -> None:
@@ -127,16 +151,7 @@ def render_town(
     x0, y0, x1, y1 = bounds
     px_per_m = min(px_per_m, max_px / max(x1 - x0, y1 - y0))
     canvas = _Canvas(bounds, px_per_m)
-    _draw_surfaces(canvas, town, _SIDEWALK, _JUNCTION, _ASPHALT)
-    for x, y, yaw in town.parking_spots:
-        c, s = math.cos(yaw), math.sin(yaw)
-        d = np.array([c, s]) * 2.9
-        p = np.array([x, y])
-        canvas.line(np.array([p - d, p + d]), (80, 80, 86), 2.2)
-    _draw_markings(canvas, town, _PAINT, _YELLOW, 0.15)
-    _draw_crossings(canvas, town, _PAINT)
-    for poly in town.buildings:
-        canvas.polygon(poly, _BUILDING, outline=(70, 56, 50))
+    _draw_town(canvas, town)
     for group in town.signal_groups:
         colour = _LAMP[group.state_at(t_s)]
         for lamp in group.lamps:
@@ -158,41 +173,114 @@ def render_town(
                     0.8,
                 )
                 start = i
-    font = ImageFont.load_default()
     for point, label in triggers:
         canvas.dot(point, 3.5, (255, 60, 180), outline=(0, 0, 0))
         ((u, v),) = canvas.px(point)
-        canvas.draw.text(
-            (u + 6, v - 6),
-            label,
-            fill=(255, 255, 255),
-            font=font,
-            stroke_width=2,
-            stroke_fill=(0, 0, 0),
-        )
+        canvas.text((u + 6, v - 6), label, (255, 255, 255), 2)
     for junction in town.junctions:
         ((u, v),) = canvas.px(junction.centre)
-        canvas.draw.text(
-            (u - 6, v - 5),
-            junction.node,
-            fill=(255, 255, 0),
-            font=font,
-            stroke_width=1,
-            stroke_fill=(0, 0, 0),
-        )
+        canvas.text((u - 6, v - 5), junction.node, (255, 255, 0), 1)
     if title:
-        canvas.draw.text(
-            (10, 10),
-            title,
-            fill=(255, 255, 255),
-            font=font,
-            stroke_width=2,
-            stroke_fill=(0, 0, 0),
+        canvas.text((10, 10), title, (255, 255, 255), 2)
+    return canvas.save(out)
+
+
+@dataclass(frozen=True)
+class SceneActor:
+    """One actor of a dynamic scene picture."""
+
+    aid: int
+    kind: ActorKind
+    x: float
+    y: float
+    yaw: float
+    speed_mps: float
+    length: float
+    width: float
+    label: str = ""
+    """Extra text (a flag, a prop's name)."""
+    ego: bool = False
+
+
+_KIND_FILL = {
+    ActorKind.VEHICLE: (70, 130, 230),
+    ActorKind.PEDESTRIAN: (240, 150, 60),
+    ActorKind.BICYCLE: (60, 200, 230),
+    ActorKind.STATIC: (255, 120, 0),
+}
+
+
+def render_scene(
+    town: Town,
+    out: Path | str,
+    *,
+    centre: tuple[float, float],
+    actors: Sequence[SceneActor],
+    signal_states: Sequence[int],
+    route: np.ndarray | None = None,
+    planned: np.ndarray | None = None,
+    track: np.ndarray | None = None,
+    lines: Sequence[str] = (),
+    window_m: float = 120.0,
+    px_per_m: float = 8.0,
+) -> Path:
+    """The dynamic scene around ``centre``: the town, every actor as a box
+    with its id and speed, props, the signals as they stand, the route, the
+    path the ego means to drive and the track it expects to drive, and a
+    few lines of text (time, the driver's reason)."""
+    half = window_m / 2
+    bounds = (centre[0] - half, centre[1] - half, centre[0] + half, centre[1] + half)
+    canvas = _Canvas(bounds, px_per_m)
+    _draw_town(canvas, town)
+    for group in town.signal_groups:
+        state = (
+            SignalState(int(signal_states[group.id]))
+            if group.id < len(signal_states)
+            else SignalState.OFF
         )
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    canvas.image.save(out)
-    return out
+        for lamp in group.lamps:
+            canvas.dot(lamp[:2], 0.8, _LAMP[state], outline=(10, 10, 10))
+    for stop in town.stop_signs:
+        canvas.dot(stop.sign[:2], 0.8, (200, 0, 0), outline=(255, 255, 255))
+    if route is not None:
+        canvas.line(route, (40, 120, 255), 0.5)
+    if planned is not None and len(planned) >= 2:
+        canvas.line(planned, (255, 255, 255), 0.25)
+    if track is not None and len(track) >= 2:
+        canvas.line(track[:, :2], (255, 60, 200), 0.2)
+    for a in actors:
+        corners = box_corners(a.x, a.y, a.yaw, a.length, a.width)[0]
+        fill = (20, 220, 120) if a.ego else _KIND_FILL.get(a.kind, (200, 200, 200))
+        canvas.polygon(corners, fill, outline=(0, 0, 0))
+        nose = np.array([a.x, a.y]) + 0.5 * a.length * np.array(
+            [math.cos(a.yaw), math.sin(a.yaw)]
+        )
+        if a.kind is not ActorKind.STATIC:
+            canvas.line(np.array([[a.x, a.y], nose]), (0, 0, 0), 0.12)
+        text = "ego" if a.ego else str(a.aid)
+        if a.kind is not ActorKind.STATIC or a.ego:
+            text += f" {a.speed_mps:.1f}"
+        if a.label:
+            text += f" {a.label}"
+        ((u, v),) = canvas.px(np.array([a.x, a.y]))
+        canvas.text((u + 6, v - 12), text, (255, 255, 255), 2)
+    for k, line in enumerate(lines):
+        canvas.text((10, 10 + 14 * k), line, (255, 255, 255), 2)
+    return canvas.save(out)
+
+
+def _draw_town(canvas: _Canvas, town: Town) -> None:
+    """The static town: surfaces, parking bays, paint, crossings, buildings."""
+    _draw_surfaces(canvas, town, _SIDEWALK, _JUNCTION, _ASPHALT)
+    for x, y, yaw in town.parking_spots:
+        c, s = math.cos(yaw), math.sin(yaw)
+        d = np.array([c, s]) * 2.9
+        p = np.array([x, y])
+        canvas.line(np.array([p - d, p + d]), (80, 80, 86), 2.2)
+    _draw_markings(canvas, town, _PAINT, _YELLOW, 0.15)
+    _draw_crossings(canvas, town, _PAINT)
+    for poly in town.buildings:
+        canvas.polygon(poly, _BUILDING, outline=(70, 56, 50))
 
 
 def _draw_surfaces(

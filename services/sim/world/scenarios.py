@@ -4,7 +4,10 @@ the edge cases that stall an end-to-end planner).
 Each scenario places what must be visible from afar when the route is
 loaded (``setup``) and starts its action once the ego reaches its trigger
 distance along the route (``trigger``), as the Leaderboard's
-``ScenarioTriggerer`` does (``research/leaderboard.md`` §2). Behaviour
+``ScenarioTriggerer`` does (``research/leaderboard.md`` §2). Where it goes
+is decided first by the placement rules (:mod:`.placement`): the nearest
+spot to the requested trigger where its situation can arise; the shift
+is recorded, and a scenario with no such spot is skipped. Behaviour
 numbers follow the scenario_runner classes where they exist (lead car
 25 m ahead braking hard, pedestrian crossing from behind a prop, oncoming
 car at 5.56 m/s, ...). All randomness comes from the world's scenario
@@ -24,6 +27,7 @@ from schemas.sim import ActorKind, TurnKind
 from services.driving.road import Town
 from services.driving.route import PlannedRoute
 from services.sim.world.pedestrians import Walker
+from services.sim.world.placement import NoSpot, Spot
 
 __all__ = ["SCENARIO_CLASSES", "Scenario", "ScenarioHost", "build_scenario"]
 
@@ -95,13 +99,9 @@ class ScenarioHost(Protocol):
 
     def spot_free(self, lane: int, s: float, clearance_m: float) -> bool: ...
 
-    def route_next_connector(self, distance_m: float) -> tuple[int, float] | None: ...
-
-    def route_junction_exit_after(self, distance_m: float) -> float | None: ...
-
 
 class Scenario:
-    """Base: fires once at ``trigger_m`` along the route."""
+    """Base: fires once at its spot's trigger distance along the route."""
 
     kind: ScenarioType
 
@@ -110,8 +110,45 @@ class Scenario:
         self.id = spec.id or f"{spec.type.value}-{index}"
         self.trigger_m = spec.trigger_m
         self.params: dict[str, Any] = dict(spec.params)
+        self.spot: Spot | None = None
+        self.skipped = ""
+        """Why the scenario was not placed ("" when it was)."""
         self.fired = False
         self.done = False
+
+    def place(self, spot: Spot | NoSpot) -> None:
+        """Take the spot the placement rules found (or the reason there is none)."""
+        if isinstance(spot, NoSpot):
+            self.skipped = spot.reason
+            self.done = True
+            return
+        self.spot = spot
+        self.trigger_m = spot.trigger_m
+
+    @property
+    def anchor_m(self) -> float:
+        """Route distance of the situation (the obstacle, the junction entry)."""
+        assert self.spot is not None
+        return self.spot.anchor_m
+
+    def record(self) -> dict[str, str | float | int | bool]:
+        """Where it went, for the trigger event and the route's record."""
+        if self.spot is None:
+            return {
+                "scenario": self.id,
+                "type": self.kind.value,
+                "requested_trigger_m": round(self.spec.trigger_m, 2),
+                "skipped": True,
+                "reason": self.skipped,
+            }
+        return {
+            "scenario": self.id,
+            "type": self.kind.value,
+            "requested_trigger_m": round(self.spot.requested_m, 2),
+            "trigger_m": round(self.spot.trigger_m, 2),
+            "shift_m": round(self.spot.shift_m, 2),
+            "anchor_m": round(self.spot.anchor_m, 2),
+        }
 
     def p(self, name: str, default: float) -> float:
         return float(self.params.get(name, default))
@@ -128,7 +165,7 @@ class Scenario:
     # -- helpers -----------------------------------------------------------------
     @staticmethod
     def _lane_spot(world: ScenarioHost, distance_m: float) -> tuple[int, float]:
-        """(lane, s) of the route at ``distance_m`` (a driving lane)."""
+        """(lane, s) of the route at ``distance_m``."""
         lane = world.route.lane_at(distance_m)
         p = world.route.position_at(distance_m)
         s, _ = world.town.lanes[lane].centre.project(float(p[0]), float(p[1]))
@@ -145,6 +182,31 @@ class Scenario:
         p = lane.position(s)
         s_opp, _ = opp.centre.project(float(p[0]), float(p[1]))
         return opp.id, s_opp
+
+    @staticmethod
+    def _upstream(
+        world: ScenarioHost, lane_id: int, s: float, back_m: float
+    ) -> tuple[int, float, list[int]] | None:
+        """A driving-lane spot ``back_m`` upstream of (lane, s), through the
+        junctions before it (straight on where it can), and the lanes from
+        there to ``lane_id``; None where the lanes run out."""
+        town = world.town
+        lanes = [lane_id]
+        while True:
+            if s - back_m >= 0.0 and not town.lanes[lane_id].is_connector:
+                return lane_id, s - back_m, lanes[:-1][::-1]
+            back_m -= s
+            preds = town.lanes[lane_id].predecessors
+            if not preds:
+                return None
+            straight = [p for p in preds if town.lanes[p].turn is TurnKind.STRAIGHT]
+            lane_id = (straight or preds)[0]
+            if town.lanes[lane_id].is_connector:
+                back_m = max(back_m, 0.0)
+            s = town.lanes[lane_id].length
+            lanes.append(lane_id)
+            if len(lanes) > 8:
+                return None
 
 
 class ControlLoss(Scenario):
@@ -177,7 +239,7 @@ class LeadVehicleBrake(Scenario):
     kind = ScenarioType.LEAD_VEHICLE_BRAKE
 
     def trigger(self, world: ScenarioHost) -> None:
-        lane, s = self._lane_spot(world, world.progress_m + self.p("ahead_m", 25.0))
+        lane, s = self._lane_spot(world, self.anchor_m)
         self.car = world.spawn_vehicle(
             lane, s, v=max(world.ego_speed_mps, 5.0), flags=ActorFlag.NO_LANE_CHANGE
         )
@@ -206,8 +268,7 @@ class OccludedPedestrian(Scenario):
     kind = ScenarioType.OCCLUDED_PEDESTRIAN
 
     def setup(self, world: ScenarioHost) -> None:
-        d = self.trigger_m + self.p("ahead_m", 16.0)
-        lane_id, s = self._lane_spot(world, d)
+        lane_id, s = self._lane_spot(world, self.anchor_m)
         lane = world.town.lanes[lane_id]
         h = lane.heading_at(s)
         right = np.array([math.sin(h), -math.cos(h)])
@@ -234,10 +295,8 @@ class CyclistAfterTurn(Scenario):
     kind = ScenarioType.CYCLIST_AFTER_TURN
 
     def trigger(self, world: ScenarioHost) -> None:
-        exit_d = world.route_junction_exit_after(world.progress_m)
-        if exit_d is None:
-            self.done = True
-            return
+        assert self.spot is not None
+        exit_d = self.spot.exit_m
         d = exit_d + self.p("past_junction_m", 10.0)
         lane_id, s = self._lane_spot(world, d)
         lane = world.town.lanes[lane_id]
@@ -248,9 +307,7 @@ class CyclistAfterTurn(Scenario):
         start = base + right * (lane.width_m / 2 + 2.5)
         end = start - right * (span + 2.0)
         speed = self.p("speed_mps", 4.5)
-        eta_ego = max(exit_d + 10.0 - world.progress_m, 1.0) / max(
-            world.ego_speed_mps, 3.0
-        )
+        eta_ego = max(d - world.progress_m, 1.0) / max(world.ego_speed_mps, 3.0)
         delay = max(eta_ego - (span / 2) / speed - 0.5, 0.0)
         world.spawn_walker_scripted(
             np.array([start, end]), speed, world.t + delay, kind=ActorKind.BICYCLE
@@ -263,7 +320,7 @@ class SlowLeadVehicle(Scenario):
     kind = ScenarioType.SLOW_LEAD_VEHICLE
 
     def trigger(self, world: ScenarioHost) -> None:
-        lane, s = self._lane_spot(world, world.progress_m + self.p("ahead_m", 35.0))
+        lane, s = self._lane_spot(world, self.anchor_m)
         car = world.spawn_vehicle(lane, s, v=3.0, flags=ActorFlag.NO_LANE_CHANGE)
         world.override_speed(
             car, world.town.lanes[lane].speed_limit_mps / self.p("slowdown", 3.2)
@@ -280,12 +337,12 @@ class _Obstacle(Scenario):
         if self.at_setup:
             # far enough that the oncoming cars are on their way before the
             # ego is close enough to decide whether to pass
-            self._place(world, self.trigger_m + self.p("ahead_m", 60.0))
+            self._place(world)
 
     def trigger(self, world: ScenarioHost) -> None:
         if not self.at_setup:
-            self._place(world, world.progress_m + self.p("ahead_m", 50.0))
-        # the oncoming stream is on its way from the start, so it is visible
+            self._place(world)
+        # the oncoming stream is on its way from the trigger on
         opp = self._opposite(world, self.lane_id, self.s)
         if opp is None:
             return
@@ -293,27 +350,34 @@ class _Obstacle(Scenario):
         speed = self.p("oncoming_speed_mps", 5.56)
         first = self.p("oncoming_start_m", 60.0)
         gap = self.p("oncoming_gap_m", 28.0)
+        self.oncoming: list[int] = []
         for k in range(int(self.p("oncoming", 3))):
-            start = opp_s - first - k * gap
-            if start < 2.0:
-                break
-            if world.spot_free(opp_lane, start, 10.0):
+            for extra in (0.0, 8.0, 16.0, 24.0):
+                where = self._upstream(world, opp_lane, opp_s, first + k * gap + extra)
+                if where is None:
+                    break
+                lane, s, then = where
+                if not world.spot_free(lane, s, 9.0):
+                    continue
                 car = world.spawn_vehicle(
-                    opp_lane, start, v=speed, flags=ActorFlag.NO_LANE_CHANGE
+                    lane, s, v=speed, flags=ActorFlag.NO_LANE_CHANGE
                 )
+                if then:
+                    world.set_route(car, then)
                 world.override_speed(car, speed * 1.6)
+                self.oncoming.append(car)
+                break
 
-    def _place(self, world: ScenarioHost, d: float) -> None:
-        lane_id, s = self._lane_spot(world, d)
+    def _place(self, world: ScenarioHost) -> None:
+        lane_id, s = self._lane_spot(world, self.anchor_m)
         self.lane_id, self.s = lane_id, s
         lane = world.town.lanes[lane_id]
-        lateral = -self.offset_m
         self.car = world.spawn_vehicle(
             lane_id,
             s,
             flags=ActorFlag.STATIC | ActorFlag.HAZARD,
             mode=VehicleMode.PARKED,
-            lateral_m=lateral,
+            lateral_m=-self.offset_m,
         )
         if self.kind is ScenarioType.BROKEN_DOWN_VEHICLE:
             h = lane.heading_at(s)
@@ -356,7 +420,7 @@ class ConstructionZone(Scenario):
     kind = ScenarioType.CONSTRUCTION_ZONE
 
     def setup(self, world: ScenarioHost) -> None:
-        d0 = self.trigger_m + self.p("ahead_m", 30.0)
+        d0 = self.anchor_m
         length = self.p("length_m", 30.0)
         lane_id, s = self._lane_spot(world, d0)
         lane = world.town.lanes[lane_id]
@@ -371,10 +435,19 @@ class ConstructionZone(Scenario):
             (1.0, 0.55, 0.0),
             "static.barrier",
         )
+        # cones follow the route's lane (the placement keeps the whole zone
+        # on it): never stacked at a lane end
         for k in np.arange(4.0, length + 0.1, 4.0):
-            q = lane.position(min(s + k, lane.length))
+            q = world.route.position_at(d0 + float(k))
+            hq = world.route.heading_at(d0 + float(k))
             world.add_prop(
-                float(q[0]), float(q[1]), h, 0.45, 0.45, (1.0, 0.45, 0.0), "static.cone"
+                float(q[0]),
+                float(q[1]),
+                hq,
+                0.45,
+                0.45,
+                (1.0, 0.45, 0.0),
+                "static.cone",
             )
 
 
@@ -385,11 +458,8 @@ class JunctionDeadlock(Scenario):
     kind = ScenarioType.JUNCTION_DEADLOCK
 
     def trigger(self, world: ScenarioHost) -> None:
-        exit_d = world.route_junction_exit_after(world.progress_m)
-        if exit_d is None:
-            self.done = True
-            return
-        lane_id, s = self._lane_spot(world, exit_d + 3.0)
+        assert self.spot is not None
+        lane_id, s = self._lane_spot(world, self.spot.exit_m + 3.0)
         self.car = world.spawn_vehicle(
             lane_id,
             s,
@@ -410,7 +480,7 @@ class KerbPedestrian(Scenario):
     kind = ScenarioType.KERB_PEDESTRIAN
 
     def setup(self, world: ScenarioHost) -> None:
-        lane_id, s = self._lane_spot(world, self.trigger_m + self.p("ahead_m", 20.0))
+        lane_id, s = self._lane_spot(world, self.anchor_m)
         lane = world.town.lanes[lane_id]
         h = lane.heading_at(s)
         right = np.array([math.sin(h), -math.cos(h)])
@@ -423,18 +493,20 @@ class KerbPedestrian(Scenario):
 
 
 class _JunctionTraffic(Scenario):
-    """Crossing or oncoming cars at the next junction on the route."""
+    """Crossing or oncoming cars at the junction the placement chose."""
+
+    flags = ActorFlag.NO_LANE_CHANGE
 
     def _movers(self, world: ScenarioHost) -> list[tuple[int, int]]:
         """(approach lane, connector) pairs that should carry traffic."""
         raise NotImplementedError
 
+    def _junction(self) -> None:
+        assert self.spot is not None
+        self.conn, self.entry_d = self.spot.connector, self.spot.anchor_m
+
     def trigger(self, world: ScenarioHost) -> None:
-        info = world.route_next_connector(world.progress_m)
-        if info is None:
-            self.done = True
-            return
-        self.conn, self.entry_d = info
+        self._junction()
         count = int(self.p("vehicles", 3))
         gap = self.p("gap_m", 22.0)
         for approach, conn in self._movers(world):
@@ -447,10 +519,6 @@ class _JunctionTraffic(Scenario):
                     approach, s, v=min(lane.speed_limit_mps, 8.0), flags=self.flags
                 )
                 world.set_route(car, [conn])
-                if self.flags & ActorFlag.RUNS_RED:
-                    world.override_speed(car, self.p("speed_mps", 10.0))
-
-    flags = ActorFlag.NO_LANE_CHANGE
 
     def _conflicting_approaches(
         self, world: ScenarioHost, want_straight: bool = True
@@ -481,11 +549,7 @@ class RedLightRunner(_JunctionTraffic):
     flags = ActorFlag.NO_LANE_CHANGE | ActorFlag.RUNS_RED
 
     def trigger(self, world: ScenarioHost) -> None:
-        info = world.route_next_connector(world.progress_m)
-        if info is None:
-            self.done = True
-            return
-        self.conn, self.entry_d = info
+        self._junction()
         town = world.town
         approach_lane = town.lanes[self.conn].predecessors[0]
         group = town.signal_of_lane.get(approach_lane)

@@ -251,6 +251,7 @@ class Traffic:
             ((flags & ActorFlag.RUNS_RED) != 0).tolist(),
             self.stopped_at[idx].tolist(),
             ((flags & ActorFlag.STATIC) != 0).tolist(),
+            self.still_s[idx].tolist(),
             strict=True,
         )
         return [Occupant(*c) for c in columns]

@@ -43,6 +43,7 @@ from services.sim.scoring import (
 )
 from services.sim.world.pedestrians import Pedestrians, Walker
 from services.sim.world.physics import Physics
+from services.sim.world.placement import place_scenarios
 from services.sim.world.scenarios import Scenario, build_scenario
 from services.sim.world.sensors import Scene, SensorRig, SensorSpec
 from services.sim.world.towns import load_town
@@ -190,17 +191,25 @@ class World:
         self.progress_m = 0.0
         self.ended: str | None = None
         self.sensors = SensorRig(self.town, self.config.sensors, rng_sensors)
-        self._connector_runs = self._connector_marks()
         self._next_conn = self._next_connector_of_lane()
         self.ego_lane, self.ego_s = -1, 0.0
         self._ego_stopped_at = math.nan
         """When the ego stopped at the stop line of its lane (NaN: not yet)."""
+        self._ego_still_s = 0.0
+        """How long the ego has stood still."""
         self._locate_ego()
         self.scenarios: list[Scenario] = [
             build_scenario(s, i) for i, s in enumerate(spec.scenarios)
         ]
-        for scenario in self.scenarios:
-            scenario.setup(self)
+        spots = place_scenarios(
+            self.town,
+            self.route,
+            [(s.kind, s.params, s.spec.trigger_m) for s in self.scenarios],
+        )
+        for scenario, spot in zip(self.scenarios, spots, strict=True):
+            scenario.place(spot)
+            if scenario.spot is not None:
+                scenario.setup(self)
         self._update_statics()
         self._populate()
         self.physics = Physics(self.town.buildings)
@@ -360,9 +369,13 @@ class World:
             count = traffic.parked or int(len(spots) * self.config.parked_fraction)
             chosen = rng.choice(len(spots), size=min(count, len(spots)), replace=False)
             start = np.array([self.ego.x, self.ego.y])
+            placed = self._all_xy()  # the ego and what scenarios placed
             for k in sorted(int(c) for c in chosen):
                 x, y, yaw = spots[k]
                 if math.hypot(x - start[0], y - start[1]) < 8.0:
+                    continue
+                # keep the kerb beside a scenario's props, cars and walkers free
+                if np.min(np.hypot(placed[:, 0] - x, placed[:, 1] - y)) < 6.0:
                     continue
                 slot = self.traffic.add(
                     self._new_id(),
@@ -391,27 +404,8 @@ class World:
             if self.peds.add_background(self._new_id()) is None:
                 break
 
-    # -- route helpers for scenarios -------------------------------------------------
-    def _connector_marks(self) -> list[tuple[int, float, float]]:
-        lanes = self.route.dense_lane
-        s = np.concatenate(
-            (
-                [0.0],
-                np.cumsum(np.linalg.norm(np.diff(self.route.dense, axis=0), axis=1)),
-            )
-        )
-        runs = []
-        i = 0
-        while i < len(lanes):
-            j = i
-            while j + 1 < len(lanes) and lanes[j + 1] == lanes[i]:
-                j += 1
-            if self.town.lanes[int(lanes[i])].is_connector:
-                runs.append((int(lanes[i]), float(s[i]), float(s[j])))
-            i = j + 1
-        return runs
-
     def _next_connector_of_lane(self) -> dict[int, int]:
+        """The connector the route takes next from each of its lanes."""
         out: dict[int, int] = {}
         ids = self.route.lane_ids
         for k, lane in enumerate(ids):
@@ -420,20 +414,6 @@ class World:
                     out.setdefault(lane, nxt)
                     break
         return out
-
-    def route_next_connector(self, distance_m: float) -> tuple[int, float] | None:
-        """The next junction connector on the route and where it starts."""
-        for lane, d0, _ in self._connector_runs:
-            if d0 >= distance_m:
-                return lane, d0
-        return None
-
-    def route_junction_exit_after(self, distance_m: float) -> float | None:
-        """Where the route leaves the next junction (at or after ``distance_m``)."""
-        for _, _, d1 in self._connector_runs:
-            if d1 >= distance_m:
-                return d1
-        return None
 
     def control_noise(
         self, steer_std: float, throttle_std: float, duration_s: float
@@ -614,6 +594,7 @@ class World:
                     next_lane=self._next_conn.get(self.ego_lane, -1),
                     granted=e.v > EGO_CLAIM_MPS,
                     stopped_at_s=self._ego_stopped_at,
+                    standing_s=self._ego_still_s,
                 ),
             )
         return occ
@@ -627,17 +608,23 @@ class World:
         self._actors_now = None
         dt = self.dt
         self._apply_control(control)
+        self._ego_still_s = self._ego_still_s + dt if self.ego.v < 0.1 else 0.0
         self._locate_ego()
         for scenario in self.scenarios:
             if not scenario.fired and self.progress_m >= scenario.trigger_m:
                 scenario.fired = True
-                scenario.trigger(self)
-                self.events.append(
-                    WorldEvent(
-                        "scenario_triggered",
-                        f"{scenario.id} triggered",
-                        detail={"scenario": scenario.id, "type": scenario.kind.value},
+                if scenario.spot is None:
+                    message = f"{scenario.id} skipped: {scenario.skipped}"
+                else:
+                    scenario.trigger(self)
+                    shift = scenario.spot.shift_m
+                    message = f"{scenario.id} triggered" + (
+                        f" (moved {shift:+.1f} m to a valid spot)"
+                        if abs(shift) > 0.05
+                        else ""
                     )
+                self.events.append(
+                    WorldEvent("scenario_triggered", message, detail=scenario.record())
                 )
             if scenario.fired and not scenario.done:
                 scenario.update(self)

@@ -193,3 +193,33 @@ def test_nobody_enters_across_a_driver_holding_a_grant(
             assert not may_enter(town, asker, b, 1.0, states, occupancy, RULES).go
             found += 1
     assert found > 0
+
+
+def test_a_major_road_car_held_long_by_its_exit_claims_nothing() -> None:
+    """Gridlock breaker: the car on the major road stands at the junction
+    because its own exit is full; the minor-road car may use the gap."""
+    town = load_town("town06")
+    junction = next(
+        j
+        for j in town.junctions
+        if j.control is JunctionControl.MINOR_STOP and len(j.connectors) > 2
+    )
+    states = np.zeros(0, dtype=np.uint8)
+    for a, b in _conflicting_pairs(town):
+        if town.lanes[a].junction_id != junction.id:
+            continue
+        major_a = town.lanes[_approach(town, a)].road_id in junction.major_roads
+        major_b = town.lanes[_approach(town, b)].road_id in junction.major_roads
+        if not major_a or major_b:
+            continue
+        waiting = _at(town, 500, a, 0.5, 0.0, standing_s=1.0)
+        minor = _at(town, EGO_ID, b, 0.5, 0.0, stopped_at_s=0.0)
+        assert has_priority(town, waiting, a, minor, b, states, RULES)
+        stuck = _at(town, 500, a, 0.5, 0.0, standing_s=RULES.stale_claim_s + 1.0)
+        assert not has_priority(town, stuck, a, minor, b, states, RULES)
+        granted = _at(town, 500, a, 0.5, 0.0, standing_s=9.0, granted=True)
+        occupancy: dict = {}
+        add_occupant(occupancy, town, granted)
+        assert not may_enter(town, minor, b, 0.5, states, occupancy, RULES).go
+        return
+    pytest.fail("no major/minor conflict found")

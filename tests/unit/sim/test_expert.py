@@ -181,3 +181,114 @@ def test_passes_a_broken_down_car_through_the_free_oncoming_lane() -> None:
     assert any(passing)
     assert world.progress_m > 80.0
     assert not [k for k in infractions(world) if k.startswith("collisions")]
+
+
+def _lane_s(world: World) -> tuple[int, float]:
+    lane_id = world.route.lane_ids[0]
+    s = world.town.lanes[lane_id].centre.project(world.ego.x, world.ego.y)[0]
+    return lane_id, s
+
+
+def _collisions(world: World) -> list[str]:
+    return [k for k in infractions(world) if k.startswith("collisions")]
+
+
+def test_passes_a_double_parked_car_on_a_narrow_street_when_the_way_is_clear() -> None:
+    # town07: 3 m residential lanes with cars parked along the kerbs
+    world, expert = scene("town07", ["a1", "b1", "c1"], 0.1, 0.5)
+    lane_id, s = _lane_s(world)
+    world.spawn_vehicle(
+        lane_id,
+        s + 45.0,
+        flags=ActorFlag.STATIC | ActorFlag.HAZARD,
+        mode=VehicleMode.PARKED,
+        lateral_m=-0.5,
+    )
+    passing = []
+    for _ in range(int(35.0 / world.dt)):
+        world.step(expert.act(adapters.world_truth(world, world.truth())))
+        passing.append(expert.debug.passing)
+    assert any(passing)
+    assert world.progress_m > 70.0
+    assert not _collisions(world)
+
+
+def test_waits_behind_a_double_parked_car_while_oncoming_cars_come() -> None:
+    world, expert = scene("town07", ["a1", "b1", "c1"], 0.1, 0.5)
+    lane_id, s = _lane_s(world)
+    lane = world.town.lanes[lane_id]
+    blocker_s = s + 35.0
+    world.spawn_vehicle(
+        lane_id,
+        blocker_s,
+        flags=ActorFlag.STATIC | ActorFlag.HAZARD,
+        mode=VehicleMode.PARKED,
+        lateral_m=-0.5,
+    )
+    oncoming = lane.left_id
+    spawn_at = {2.0, 6.0, 10.0}
+    cars: list[int] = []
+    out_while_oncoming = []
+    started = None
+    for _ in range(int(50.0 / world.dt)):
+        if any(abs(world.t - t0) < world.dt / 2 for t0 in spawn_at):
+            cars.append(world.spawn_vehicle(oncoming, 3.0, v=7.0))
+        world.step(expert.act(adapters.world_truth(world, world.truth())))
+        _, offset = lane.centre.project(world.ego.x, world.ego.y)
+        # an oncoming car still ahead of the ego, heading for it
+        ahead = [
+            c
+            for c in cars
+            if (slot := world.traffic.slot_of(c)) is not None
+            and world.traffic.lane[slot] == oncoming
+            and lane.centre.project(world.traffic.x[slot], world.traffic.y[slot])[0]
+            > lane.centre.project(world.ego.x, world.ego.y)[0]
+        ]
+        if offset > 1.0:
+            started = world.t if started is None else started
+            out_while_oncoming.append(len(ahead))
+    assert len(cars) == 3
+    assert started is not None and started > 10.0  # it waited for the stream
+    assert max(out_while_oncoming) == 0  # never in their lane while they came
+    assert world.progress_m > 60.0
+    assert not _collisions(world)
+
+
+def _junction_scene(path: list[str], start_frac: float):
+    """A town02 route through a junction whose light stays green; its connector."""
+    world, expert = scene("town02", path, start_frac)
+    world.force_green(_our_group(world), 120.0)
+    conn = next(
+        lane for lane in world.route.lane_ids if world.town.lanes[lane].is_connector
+    )
+    return world, expert, conn
+
+
+def test_gets_round_a_broken_down_car_inside_a_junction() -> None:
+    world, expert, conn = _junction_scene(["a2", "b2", "c2"], 0.5)
+    world.spawn_vehicle(
+        conn,
+        world.town.lanes[conn].length / 2,
+        flags=ActorFlag.STATIC | ActorFlag.HAZARD,
+        mode=VehicleMode.PARKED,
+    )
+    drive(world, expert, 45.0)
+    exit_lane = world.route.lane_ids[-1]
+    assert world.ego_lane == exit_lane
+    assert not _collisions(world)
+
+
+def test_clears_a_cone_on_the_inside_of_a_tight_turn() -> None:
+    world, expert, conn = _junction_scene(["a2", "b2", "b1"], 0.6)
+    lane = world.town.lanes[conn]
+    s = lane.length / 2
+    h = lane.heading_at(s)
+    inside = lane.position(s) + np.array([np.sin(h), -np.cos(h)]) * (
+        lane.width_m / 2 - 0.3
+    )  # a right turn: the inside is on the right
+    world.add_prop(
+        float(inside[0]), float(inside[1]), h, 0.45, 0.45, (1, 0.4, 0), "static.cone"
+    )
+    drive(world, expert, 30.0)
+    assert world.ego_lane == world.route.lane_ids[-1]
+    assert not _collisions(world)

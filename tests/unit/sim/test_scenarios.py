@@ -46,6 +46,7 @@ class Run:
     applied_steer: list[tuple[float, float]]
     """(sim time, applied steer) of every tick."""
     trigger_t: float
+    detail: dict
 
 
 def run(
@@ -69,12 +70,19 @@ def run(
     before = world.truth()
     history = [world.progress_m]
     steer: list[tuple[float, float]] = []
-    fired: tuple[float, float, float, TruthState] | None = None
+    fired: tuple[float, float, float, TruthState, dict] | None = None
     while world.ended is None and world.t < 120.0:
         events = world.step(blind(world, speed_mps=speed_mps))
         steer.append((world.t, world.ego.applied.steer))
-        if fired is None and any(e.kind == "scenario_triggered" for e in events):
-            fired = (history[-2], history[-1], world.t, world.truth())
+        triggered = [e for e in events if e.kind == "scenario_triggered"]
+        if fired is None and triggered:
+            fired = (
+                history[-2],
+                history[-1],
+                world.t,
+                world.truth(),
+                dict(triggered[0].detail),
+            )
         history.append(world.progress_m)
         if fired is not None and world.t > fired[2] + after_s:
             break
@@ -89,13 +97,20 @@ def run(
         fired[1],
         steer,
         fired[2],
+        fired[4],
     )
 
 
-def assert_fired_at_its_trigger(r: Run, trigger_m: float) -> None:
+def assert_fired_at_its_trigger(r: Run, requested_m: float) -> None:
+    """It fired where its spot says, and the event says how far the spot is
+    from the requested trigger."""
+    (scenario,) = r.world.scenarios
+    trigger_m = scenario.trigger_m
     # the world checks the trigger at the start of a tick with the progress
     # the scorer reached on the one before
     assert r.progress_before_m < trigger_m <= r.progress_at_m + 1e-6
+    assert r.detail["requested_trigger_m"] == pytest.approx(requested_m)
+    assert r.detail["shift_m"] == pytest.approx(trigger_m - requested_m, abs=0.01)
 
 
 def vehicles(truth: TruthState) -> np.ndarray:
