@@ -168,10 +168,12 @@ def box_path_hits(
     speed_mps: float,
     margin_m: float = 0.0,
     ignore: np.ndarray | None = None,
+    standing_margin_m: float | None = None,
 ) -> BoxHit:
     """Sweep a driver's box (centre poses ``track`` (K, 3) x, y, yaw at
     distances ``q`` (K,) ahead, ``q[0] = 0`` being where it is) against
-    footprint circles, with ``margin_m`` to spare on every side.
+    footprint circles, with ``margin_m`` to spare on every side
+    (``standing_margin_m`` for circles of actors that stand still).
 
     The box follows the track's headings, so its corners swing out in a
     turn as the real car's do. Predicted circles count only where the
@@ -195,6 +197,10 @@ def box_path_hits(
         return clear
     c = feet.centres[idx]
     r = feet.radii[idx]
+    margin = np.full(len(idx), margin_m)
+    if standing_margin_m is not None:
+        still = np.hypot(*feet.velocity[idx].T) < 0.3
+        margin[still] = standing_margin_m
     cos_t, sin_t = np.cos(track[:, 2])[:, None], np.sin(track[:, 2])[:, None]
     dx0 = c[None, :, 0] - track[:, 0:1]
     dy0 = c[None, :, 1] - track[:, 1:2]
@@ -211,7 +217,7 @@ def box_path_hits(
     now = np.full(group.max() + 1, np.inf)
     np.minimum.at(now, group, room[0])
     ref = now[group][None, :]
-    inside = (room < margin_m) & ((room < ref - CLOSING_M) | (room < CLOSING_M))
+    inside = (room < margin[None, :]) & ((room < ref - CLOSING_M) | (room < CLOSING_M))
     if feet.time_s is not None:
         t_c = feet.time_s[idx]
         arrive = q[:, None] / max(speed_mps, 1.5)
@@ -226,7 +232,7 @@ def box_path_hits(
     k = first[cols]
     prev = np.maximum(k - 1, 0)
     # from the last free pose, how far the box front is from the circle
-    ahead = np.maximum(along[prev, cols] - half_length_m - r[cols] - margin_m, 0.0)
+    ahead = np.maximum(along[prev, cols] - half_length_m - r[cols] - margin[cols], 0.0)
     gap = np.where(k == 0, 0.0, np.minimum(q[prev] + ahead, q[k]))
     best = int(np.argmin(gap))
     col = cols[best]

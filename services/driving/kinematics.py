@@ -27,6 +27,7 @@ __all__ = [
     "EgoParams",
     "IDMParams",
     "bicycle_step",
+    "curve_look_ahead",
     "idm_accel",
     "look_ahead_speed",
     "predict_track",
@@ -49,6 +50,8 @@ IDM_MAX_DECEL_MPS2 = 8.0
 """Hardest braking IDM may ask for (about mu * g)."""
 LOOK_AHEAD_DECEL_MPS2 = 2.0
 """Gentle deceleration assumed by :func:`look_ahead_speed`."""
+LOOK_AHEAD_CUT_M = 0.25
+"""How far inside a turn a pure-pursuit chord may cut [m]."""
 LOOK_AHEAD_LAG_M = 3.0
 """Distance a cap ahead is treated as already reached (the car's half length)."""
 
@@ -156,6 +159,20 @@ def idm_accel(
         )
     acc = a_max * (free - interaction)
     return np.clip(acc, -IDM_MAX_DECEL_MPS2, a_max)
+
+
+def curve_look_ahead(
+    look_ahead_m: np.ndarray | float,
+    curvature_per_m: np.ndarray | float,
+    cut_m: float = LOOK_AHEAD_CUT_M,
+    shortest_m: float = 2.5,
+) -> np.ndarray:
+    """A pure-pursuit look-ahead shortened for a turn of ``curvature_per_m``
+    so the chord it flies sags at most ``cut_m`` inside the path (a chord of
+    length ``l`` on radius ``R`` sags ``l^2 / (8 R)``)."""
+    kappa = np.maximum(np.asarray(curvature_per_m, dtype=np.float64), 1e-6)
+    limit = np.maximum(np.sqrt(8.0 * cut_m / kappa), shortest_m)
+    return np.minimum(np.asarray(look_ahead_m, dtype=np.float64), limit)
 
 
 def look_ahead_speed(

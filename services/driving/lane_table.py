@@ -19,6 +19,12 @@ KEY_SPAN = 1.0e5
 """Spacing of lanes in the packed sort key (longer than any lane) [m]."""
 
 
+def _max_curvature(lane) -> float:
+    h = np.unwrap(lane.centre.heading)
+    ds = np.maximum(np.gradient(lane.centre.s), 1e-3)
+    return float(np.abs(np.gradient(h) / ds).max()) if len(h) > 2 else 0.0
+
+
 class LaneTable:
     """Packed lane centre lines of a town."""
 
@@ -64,6 +70,8 @@ class LaneTable:
         d = np.diff(self.points, axis=0)
         seg_heading = np.arctan2(d[:, 1], d[:, 0])
         self.seg_heading = np.append(seg_heading, seg_heading[-1])
+        self.max_curvature = np.array([_max_curvature(lane) for lane in town.lanes])
+        """Tightest curvature of each lane's centre line [1/m]."""
 
     def _segment(
         self, lane: np.ndarray, s: np.ndarray

@@ -55,6 +55,7 @@ from services.driving.kinematics import (
     EGO_WHEELBASE_M,
     EgoParams,
     IDMParams,
+    curve_look_ahead,
     idm_accel,
     look_ahead_speed,
     predict_track,
@@ -100,6 +101,9 @@ class ExpertConfig:
     comfort_decel_mps2: float = 3.5
     corridor_margin_m: float = 0.3
     """Room kept around its box along the predicted track [m]."""
+    standing_margin_m: float = 0.2
+    """... from things that stand still (parked cars, props, a car waiting
+    at its stop line beside the junction path) [m]."""
     right_of_way: RightOfWayConfig = field(
         default_factory=lambda: RightOfWayConfig(stop_wait_s=1.2)
     )
@@ -273,10 +277,7 @@ class Expert:
         ld = min(max(base + per * speed_mps, lo), hi)
         i = min(index, len(self.path_curvature) - 1)
         kappa = float(self.path_curvature[i : i + int(ld) + 2].max())
-        if kappa > 1e-3:
-            # a chord of length ld on radius R sags ld^2 / (8 R) inside it
-            ld = min(ld, max(math.sqrt(8.0 * self.cfg.look_ahead_cut_m / kappa), 2.5))
-        return ld
+        return float(curve_look_ahead(ld, kappa, self.cfg.look_ahead_cut_m))
 
     def _track(
         self,
@@ -363,6 +364,7 @@ class Expert:
             EGO_ID,
             v,
             cfg.corridor_margin_m,
+            standing_margin_m=cfg.standing_margin_m,
         )
         gap, blocker = hit.gap_m, hit.owner
         lead_v = max(hit.speed_along_mps, 0.0)

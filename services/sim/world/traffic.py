@@ -40,6 +40,7 @@ from services.driving.geometry import wrap_angle
 from services.driving.kinematics import (
     IDMParams,
     bicycle_step,
+    curve_look_ahead,
     idm_accel,
     look_ahead_speed,
     pure_pursuit_steer,
@@ -509,7 +510,15 @@ class Traffic:
         self.accel[drive] = acc
         # steering: pure pursuit on the path (plus a lateral offset)
         base, per_mps, lo, hi = cfg.look_ahead_m
-        ld = np.clip(base + per_mps * v, lo, hi)
+        kappa = np.maximum(
+            self.table.max_curvature[self.lane[drive]],
+            np.where(
+                self.path[drive, 0] >= 0,
+                self.table.max_curvature[np.maximum(self.path[drive, 0], 0)],
+                0.0,
+            ),
+        )
+        ld = curve_look_ahead(np.clip(base + per_mps * v, lo, hi), kappa)
         la_lane, la_s = self.along(drive, ld[:, None])
         target, _ = self.table.pose_offset(
             la_lane[:, 0], la_s[:, 0], self.lane_offset[drive]

@@ -16,7 +16,7 @@ import numpy as np
 from schemas.common import EGO_ID, ActorFlag, VehicleMode
 from schemas.route import RouteSpec
 from schemas.sim import ActorKind, SignalState
-from services.driving.corridor import footprints
+from services.driving.corridor import Footprints, footprints
 from services.driving.geometry import box_corners, point_in_polygon, wrap_angle
 from services.driving.kinematics import (
     EGO_LENGTH_M,
@@ -59,6 +59,8 @@ __all__ = [
     "WorldEvent",
 ]
 
+EGO_COVER_EXCESS_M = 0.1
+"""The ego's footprint circles cover its corners, sticking out this much."""
 EGO_CLAIM_MPS = 1.0
 """A moving ego claims the junction it approaches: NPCs treat it as granted."""
 DISTANCE_LIGHT_M = 15.0
@@ -633,14 +635,12 @@ class World:
             self._update_statics()
         self._signals = self._signal_states()
         actors = self._actors()
-        feet = footprints(
-            actors["ids"],
-            actors["x"],
-            actors["y"],
-            actors["yaw"],
-            actors["v"],
-            actors["length"],
-            actors["width"],
+        cols = [actors[k] for k in ("ids", "x", "y", "yaw", "v", "length", "width")]
+        # NPCs see the ego's whole box, corners too: it may stand at any angle
+        # across their path (in a junction, mid-pass), unlike cars in lanes
+        feet = Footprints.join(
+            footprints(*(c[:1] for c in cols), cover_excess_m=EGO_COVER_EXCESS_M),
+            footprints(*(c[1:] for c in cols)),
         )
         e = self.ego
         avoid = [self.peds.states()[:, :2]] if self.peds.walkers else []
