@@ -23,7 +23,7 @@ from schemas.topics import (
 )
 from services.common.bus import poll_until
 from services.common.fake_bus import FakeBus, FakeNetwork
-from services.viz.bridge import CHANNELS, SENSOR_CHANNELS
+from services.viz.bridge import CHANNELS, SENSOR_CHANNELS, Bridge
 from services.viz.clock import NS_PER_S
 from services.viz.recorder import Recorder, record_until
 from tests.unit.viz.conftest import (
@@ -52,10 +52,21 @@ def sim(net: FakeNetwork, drive):
     bus.close()
 
 
-def play(sim: FakeBus, drive, *, plans: bool = True) -> None:
-    """One short route as the stack would publish it."""
+def play(
+    sim: FakeBus, drive, *, plans: bool = True, bridge: Bridge | None = None
+) -> None:
+    """One short route as the stack would publish it.
+
+    With ``bridge``, the ticks after the first wait until that bridge has
+    the HD map it asked for at the first tick, as in a real route, whose
+    map reply (milliseconds) comes long before its end. Published without
+    a pause, a dozen ticks outrun the reply on a loaded machine: the route
+    would end, and the recording close, before the map is known.
+    """
     sim.publish(EVENTS, make_event(EventKind.ROUTE_STARTED, 0.0))
-    for truth, frame in zip(drive.truths, drive.sensors, strict=True):
+    for k, (truth, frame) in enumerate(zip(drive.truths, drive.sensors, strict=True)):
+        if k == 1 and bridge is not None:
+            assert poll_until(lambda: bridge.stats.maps == 1, 30.0)
         sim.publish(TRUTH, truth)
         sim.publish(SENSORS, frame)
         if plans:
@@ -79,7 +90,7 @@ def play(sim: FakeBus, drive, *, plans: bool = True) -> None:
 
 def record(net, sim, drive, path: Path, **kwargs) -> Recorder:
     recorder = Recorder(FakeBus(net, run=RUN), path, origin_ns=ORIGIN, **kwargs)
-    play(sim, drive, plans=kwargs.get("sensors", True))
+    play(sim, drive, plans=kwargs.get("sensors", True), bridge=recorder.bridge)
     assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, 10.0)
     recorder.close()
     return recorder
@@ -156,7 +167,7 @@ def test_bad_input_is_counted_and_the_recording_goes_on(net, sim, drive, tmp_pat
         update={"lidar_bev": np.zeros((0, 2, 2), np.uint8)}
     )
     sim.publish(SENSORS, broken)
-    play(sim, drive)
+    play(sim, drive, bridge=recorder.bridge)
     assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, 10.0)
     stats = recorder.close()
     counts = read_recording(path).counts
@@ -184,7 +195,7 @@ def test_no_sensors_leaves_the_sensor_topic_unsubscribed(net, sim, drive, tmp_pa
     recorder = Recorder(FakeBus(net, run=RUN), path, origin_ns=ORIGIN, sensors=False)
     assert not net.has_subscribers(SENSORS.key(RUN))
     assert net.has_subscribers(TRUTH.key(RUN))
-    play(sim, drive)
+    play(sim, drive, bridge=recorder.bridge)
     assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, 10.0)
     recorder.close()
     rec = read_recording(path)
@@ -232,6 +243,8 @@ def test_sensor_frames_arriving_late_keep_their_times(net, sim, drive, tmp_path)
     recorder = Recorder(FakeBus(net, run=RUN), path, origin_ns=ORIGIN)
     truths = drive.truths * 3  # 36 ticks of truth (ticks repeat: time is what counts)
     for k, truth in enumerate(truths):
+        if k == 1:  # the map reply comes before the route ends (see play)
+            assert poll_until(lambda: recorder.bridge.stats.maps == 1, 30.0)
         sim.publish(TRUTH, truth.model_copy(update={"tick": k, "sim_time_s": k * 0.05}))
     for k, frame in enumerate(drive.sensors):  # 1.8 s of sim time behind
         sim.publish(
