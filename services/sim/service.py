@@ -338,6 +338,8 @@ class SimService:
                 ]
             )
         for event in world.step(control):
+            if event.kind == "route_ended":
+                continue  # _finish announces it once, when the record is final
             self.events_pub.put(adapters.sim_event(world, event))
 
     def _decisions(self) -> list[dict[str, Any]]:

@@ -1,0 +1,84 @@
+"""The world service announces each route's end once on ``sim/events``,
+when its record is final, whether the route ran to its end or was stopped."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from schemas import AdminOp, AdminRequest, SimState
+from schemas.route import RouteSpec, TrafficSpec
+from schemas.sim import EventKind
+from schemas.topics import ADMIN, EVENTS, TRUTH
+from services.common.bus import Bus
+from services.common.fake_bus import FakeBus, FakeNetwork
+from services.sim.config import SimConfig
+from services.sim.expert_main import ExpertAgent
+from services.sim.service import SimService
+
+SHORT = RouteSpec(
+    id="end-short",
+    town="town02",
+    path=["a1", "b1"],
+    start_frac=0.15,
+    end_frac=0.75,
+    traffic=TrafficSpec(vehicles=4, pedestrians=0),
+)
+
+
+def admin(bus: Bus, op: AdminOp, **kwargs):
+    return bus.get(ADMIN, AdminRequest(op=op, **kwargs), timeout_s=30.0)
+
+
+def wait_end(bus: Bus, limit_s: float) -> None:
+    deadline = time.monotonic() + limit_s
+    while admin(bus, AdminOp.STATUS).status.state is not SimState.ENDED:
+        assert time.monotonic() < deadline, "route did not end in time"
+        time.sleep(0.05)
+
+
+def route_ends(events) -> list[str]:
+    return [e.message for e in events.drain() if e.kind is EventKind.ROUTE_ENDED]
+
+
+def test_a_completed_route_is_announced_once_after_its_record() -> None:
+    net = FakeNetwork()
+    sim_bus, agent_bus, eval_bus = (FakeBus(net, run="end") for _ in range(3))
+    events = eval_bus.subscribe(EVENTS)
+    service = SimService(sim_bus, SimConfig(agent_wait_s=10.0))
+    agent = ExpertAgent(agent_bus)
+    stop = threading.Event()
+
+    def drive() -> None:
+        while not stop.is_set():
+            agent.step(0.05)
+
+    thread = threading.Thread(target=drive, daemon=True)
+    try:
+        assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=SHORT, seed=1).ok
+        thread.start()
+        assert admin(eval_bus, AdminOp.START).ok
+        wait_end(eval_bus, 120.0)
+        record = admin(eval_bus, AdminOp.RESULTS).record
+    finally:
+        stop.set()
+        thread.join(5.0)
+        service.close()
+    assert record.status == "Completed"
+    assert route_ends(events) == ["Completed"]
+
+
+def test_a_stopped_route_is_announced_once() -> None:
+    net = FakeNetwork()
+    sim_bus, eval_bus = FakeBus(net, run="end"), FakeBus(net, run="end")
+    eval_bus.subscribe(TRUTH)  # a listener, so the world starts at once
+    events = eval_bus.subscribe(EVENTS)
+    service = SimService(sim_bus, SimConfig(control_timeout_s=0.02))
+    try:
+        assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=SHORT).ok
+        assert admin(eval_bus, AdminOp.START).ok
+        assert admin(eval_bus, AdminOp.STOP).ok
+        wait_end(eval_bus, 30.0)
+    finally:
+        service.close()
+    assert route_ends(events) == ["Failed - Stopped by the evaluator"]
