@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from services.eval.report import route_file_id
 from services.sim.scoring import STATUS_BLOCKED, STATUS_TIMED_OUT
 
 __all__ = [
@@ -190,7 +191,7 @@ def summarise(
             for seed in seeds:
                 records = runs.get(agent, {}).get(seed, [])
                 if select is not None:
-                    records = [r for r in records if r["route_id"] in select]
+                    records = [r for r in records if route_file_id(r) in select]
                 per_seed.append(list(records))
             out[agent] = _figures(per_seed)
         ad, le = out["ad"], out["lead"]
@@ -255,96 +256,201 @@ def ablation_table(summary: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def plot_ablation(summary: Mapping[str, Any], out: Path) -> Path:
-    """Grouped bars per route (DS and RC, AD vs LeAD) and time per arbiter mode."""
-    from PIL import Image, ImageDraw, ImageFont
+def plot_ablation(summary: Mapping[str, Any], out: Path, title: str = "") -> Path:
+    """Three panels, per route and overall, AD beside LeAD (mean over seeds,
+    whiskers one sample std): route completion and driving score; traversal
+    time per driven km with LeAD's relative change; sim time per arbiter mode
+    as stacked bars in the colours of the route maps."""
+    from PIL import Image, ImageDraw
 
-    routes = list(summary["routes"].items())
-    font = ImageFont.load_default()
-    colours = {"ad": (150, 150, 150), "lead": (40, 110, 230)}
-    group_w, bar_w, left, top, height = 150, 28, 60, 50, 220
-    width = left + max(len(routes), 1) * group_w + 40
-    mode_rows = 2 * len(routes) + 2
-    img = Image.new(
-        "RGB", (max(width, 720), top + height + 90 + mode_rows * 18 + 40), "white"
+    from services.eval.draw import INK, font, mode_colour, mode_words, modes_in_order
+    from services.eval.timeline import nice_ticks, nice_top
+
+    groups = [*summary["routes"].items(), ("overall", summary["overall"])]
+    head, body, small = font(20), font(15), font(13)
+    colours = {
+        ("ad", "rc"): (205, 205, 205),
+        ("ad", "ds"): (120, 120, 120),
+        ("lead", "rc"): (160, 195, 245),
+        ("lead", "ds"): (40, 110, 230),
+    }
+    bar_w, left, group_gap = 26, 80, 40
+    group_w = 4 * bar_w + 3 * 4 + group_gap
+    width = max(left + len(groups) * group_w + 40, 1000)
+    score_top, score_h = 140, 240
+    time_top, time_h = score_top + score_h + 110, 160
+    modes = modes_in_order(
+        m for _, b in groups for a in AGENTS for m in b[a].mode_time_s
     )
+    mode_top = time_top + time_h + 110
+    mode_rows = 2 * len(groups)
+    height = mode_top + mode_rows * 22 + 120
+    img = Image.new("RGB", (width, height), (255, 255, 255))
     d = ImageDraw.Draw(img)
+    seeds = ", ".join(str(x) for x in summary["seeds"])
+    d.text((10, 10), title or "Ablation: AD against LeAD", fill=INK, font=head)
     d.text(
-        (10, 10),
-        "Ablation: driving score (solid) and route completion (outline) per route; "
-        "grey = AD, blue = LeAD",
-        fill="black",
-        font=font,
+        (10, 38),
+        "AD = end-to-end planner and fast safety controller only; LeAD = the same "
+        "with the LLM slow system. Mean over seeds "
+        f"{seeds}; whiskers: ± one sample std.",
+        fill=INK,
+        font=body,
     )
-    base = top + height
-    for y_pct in (0, 25, 50, 75, 100):
-        y = base - height * y_pct / 100
-        d.line((left - 4, y, width - 20, y), fill=(225, 225, 225))
-        d.text((18, y - 6), f"{y_pct:>3}", fill="black", font=font)
-    for i, (route_id, block) in enumerate(routes):
-        x0 = left + i * group_w + 10
-        for k, agent in enumerate(AGENTS):
+    x = 10
+    for (agent, key), colour in colours.items():
+        what = "route completion RC" if key == "rc" else "driving score DS"
+        text = f"{LABELS[agent]} {what}"
+        d.rectangle((x, 66, x + 22, 80), fill=colour, outline=INK)
+        d.text((x + 28, 73), text, fill=INK, font=body, anchor="lm")
+        x += 60 + int(d.textlength(text, font=body))
+
+    def whisker(xc: float, y_of, stat: Stat) -> None:
+        if stat.mean is None or stat.std is None:
+            return
+        y0, y1 = y_of(stat.mean - stat.std), y_of(stat.mean + stat.std)
+        d.line((xc, y0, xc, y1), fill=INK, width=1)
+        for y in (y0, y1):
+            d.line((xc - 4, y, xc + 4, y), fill=INK, width=1)
+
+    def frame(top: int, h: int, ticks: list[float], hi: float, label: str):
+        def y_of(v: float) -> float:
+            return top + h - h * min(max(v, 0.0), hi) / hi
+
+        for v in ticks:
+            y = y_of(v)
+            d.line((left - 4, y, width - 20, y), fill=(225, 225, 225))
+            d.text((left - 8, y), f"{v:g}", fill=INK, font=small, anchor="rm")
+        d.text((10, top - 22), label, fill=INK, font=body, anchor="lb")
+        return y_of
+
+    # 1. RC and DS
+    y_of = frame(score_top, score_h, [0, 25, 50, 75, 100], 100.0, "score (0-100)")
+    for i, (name, block) in enumerate(groups):
+        x0 = left + 10 + i * group_w
+        k = 0
+        for agent in AGENTS:
             f: AgentFigures = block[agent]
-            x = x0 + k * (2 * bar_w + 6)
-            rc = f.rc.mean or 0.0
-            ds = f.ds.mean or 0.0
-            d.rectangle(
-                (x, base - height * rc / 100, x + bar_w, base),
-                outline=colours[agent],
-                width=2,
-            )
-            d.rectangle(
-                (x + bar_w + 2, base - height * ds / 100, x + 2 * bar_w + 2, base),
-                fill=colours[agent],
-            )
-            d.text(
-                (x, base - height * max(rc, ds) / 100 - 14),
-                f"{ds:.0f}",
-                fill="black",
-                font=font,
-            )
-        d.text((x0, base + 6), route_id[:22], fill="black", font=font)
-    y = base + 34
-    d.text(
-        (10, y),
-        "sim time per arbiter mode [s] (mean over seeds)",
-        fill="black",
-        font=font,
-    )
-    y += 18
-    palette = [
-        (60, 160, 90),
-        (230, 160, 40),
-        (200, 60, 60),
-        (120, 80, 200),
-        (90, 90, 90),
-        (40, 110, 230),
+            for key, stat in (("rc", f.rc), ("ds", f.ds)):
+                xb = x0 + k * (bar_w + 4)
+                value = stat.mean or 0.0
+                d.rectangle(
+                    (xb, y_of(value), xb + bar_w, y_of(0.0)),
+                    fill=colours[(agent, key)],
+                    outline=INK,
+                )
+                whisker(xb + bar_w / 2, y_of, stat)
+                d.text(
+                    (xb + bar_w / 2, y_of(value + (stat.std or 0.0)) - 3),
+                    f"{value:.0f}",
+                    fill=INK,
+                    font=small,
+                    anchor="mb",
+                )
+                k += 1
+        change = block["change"]["rc_pct"]
+        d.text((x0, score_top + score_h + 8), name[:24], fill=INK, font=body)
+        d.text(
+            (x0, score_top + score_h + 28),
+            f"LeAD RC {_pct(change)}",
+            fill=INK,
+            font=small,
+        )
+
+    # 2. traversal time per km
+    per_km = [
+        (b[a].time_per_km_s.mean or 0.0) + (b[a].time_per_km_s.std or 0.0)
+        for _, b in groups
+        for a in AGENTS
     ]
-    modes = sorted({m for _, b in routes for a in AGENTS for m in b[a].mode_time_s})
-    scale_total = max(
-        [
-            sum((s.mean or 0.0) for s in b[a].mode_time_s.values())
-            for _, b in routes
-            for a in AGENTS
-        ]
-        or [1.0]
+    hi = nice_top(max([*per_km, 1.0]) * 1.1, 4)
+    y_of = frame(
+        time_top,
+        time_h,
+        nice_ticks(0.0, hi, 4),
+        hi,
+        "traversal time per driven km [s/km] of sim time (grey AD, blue LeAD)",
     )
-    for route_id, block in routes:
+    for i, (name, block) in enumerate(groups):
+        x0 = left + 10 + i * group_w + bar_w + 4
+        for k, agent in enumerate(AGENTS):
+            stat = block[agent].time_per_km_s
+            xb = x0 + k * (bar_w + 4)
+            value = stat.mean or 0.0
+            d.rectangle(
+                (xb, y_of(value), xb + bar_w, y_of(0.0)),
+                fill=colours[(agent, "ds")],
+                outline=INK,
+            )
+            whisker(xb + bar_w / 2, y_of, stat)
+            d.text(
+                (xb + bar_w / 2, y_of(value + (stat.std or 0.0)) - 3),
+                "-" if stat.mean is None else f"{value:.0f}",
+                fill=INK,
+                font=small,
+                anchor="mb",
+            )
+        d.text(
+            (x0 - bar_w - 4, time_top + time_h + 8),
+            f"{name[:24]}: LeAD {_pct(block['change']['time_per_km_pct'])}",
+            fill=INK,
+            font=small,
+        )
+
+    # 3. sim time per arbiter mode
+    totals = [
+        sum((s.mean or 0.0) for s in b[a].mode_time_s.values())
+        for _, b in groups
+        for a in AGENTS
+    ]
+    hi = nice_top(max([*totals, 1.0]), 5)
+    label_w = 200
+    x_left, x_right = left + label_w, width - 30
+    d.text(
+        (10, mode_top - 30),
+        "sim time per arbiter mode [s] (mean over seeds, per route)",
+        fill=INK,
+        font=body,
+    )
+    for v in nice_ticks(0.0, hi, 5):
+        x = x_left + (x_right - x_left) * v / hi
+        d.line((x, mode_top - 4, x, mode_top + mode_rows * 22), fill=(225, 225, 225))
+        d.text(
+            (x, mode_top + mode_rows * 22 + 4),
+            f"{v:g}",
+            fill=INK,
+            font=small,
+            anchor="mt",
+        )
+    y = mode_top
+    for name, block in groups:
         for agent in AGENTS:
             f = block[agent]
-            d.text((10, y), f"{route_id[:14]} {LABELS[agent]}", fill="black", font=font)
-            x = 150
-            for j, mode in enumerate(modes):
+            d.text(
+                (10, y + 9),
+                f"{name[:20]} {LABELS[agent]}",
+                fill=INK,
+                font=small,
+                anchor="lm",
+            )
+            x = float(x_left)
+            for mode in modes:
                 seconds = (f.mode_time_s.get(mode) or Stat(None, None, 0)).mean or 0.0
-                w = (width - 190) * seconds / max(scale_total, 1e-6)
-                d.rectangle((x, y + 2, x + w, y + 14), fill=palette[j % len(palette)])
+                w = (x_right - x_left) * seconds / hi
+                if w > 0:
+                    d.rectangle((x, y + 3, x + w, y + 17), fill=mode_colour(mode))
                 x += w
-            y += 18
+            y += 22
+    y += 30
     x = 10
-    for j, mode in enumerate(modes):
-        d.rectangle((x, y + 6, x + 12, y + 18), fill=palette[j % len(palette)])
-        d.text((x + 16, y + 6), mode, fill="black", font=font)
-        x += 20 + 7 * len(mode) + 20
+    for mode in modes:
+        text = mode_words(mode)
+        if x + 40 + d.textlength(text, font=small) > width - 10:
+            x, y = 10, y + 20
+        d.rectangle((x, y, x + 18, y + 12), fill=mode_colour(mode), outline=INK)
+        d.text((x + 24, y + 6), text, fill=INK, font=small, anchor="lm")
+        x += 50 + int(d.textlength(text, font=small))
+    img = img.crop((0, 0, width, min(height, y + 30)))
     out.parent.mkdir(parents=True, exist_ok=True)
     img.save(out)
     return out
@@ -429,7 +535,11 @@ def main(argv: list[str] | None = None) -> int:
             indent=2,
         )
     )
-    plot_ablation(summary, out / "ablation.png")
+    plot_ablation(
+        summary,
+        out / "ablation.png",
+        title=f"Ablation on {args.routes.name}: AD against LeAD",
+    )
     print(f"\nablation: {out / 'ablation.json'}, {out / 'ablation.png'}")
     return 0
 

@@ -2,10 +2,12 @@
 ``_checkpoint`` shape (plus our fields), per-route traces, PNG plots, and
 the table printed at the end.
 
-A route's plot is the town drawn from the map the world service sent, the
-planned route, the driven path coloured by who was driving, and marks a
-reader needs without knowing the code: where the ego stood still and for
-how long, where each infraction happened, where the route ended and why.
+A route's map is the town drawn from the map the world service sent, the
+planned route, the driven path coloured by who was driving (the arbiter's
+mode), and marks a reader needs without knowing the code: where the ego
+stood still and for how long, where each infraction happened, where the
+LLM was consulted and what it chose, where scenarios fired, where the
+route ended and why. Its timeline is :mod:`services.eval.timeline`.
 """
 
 from __future__ import annotations
@@ -18,9 +20,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image, ImageDraw, ImageFont
+from PIL import Image, ImageDraw
 
 from services.driving.road import Town
+from services.eval.draw import (
+    DECISION_COLOUR,
+    INFRACTION_COLOUR,
+    INK,
+    Labels,
+    font,
+    mode_colour,
+    mode_words,
+    modes_in_order,
+)
+from services.eval.timeline import choice_counts, decision_times
 from services.sim.scoring import (
     BLOCKED_SPEED_MPS,
     BLOCKED_TIME_S,
@@ -29,6 +42,7 @@ from services.sim.scoring import (
     STATUS_COMPLETED,
     STATUS_DEVIATED,
     STATUS_TIMED_OUT,
+    InfractionKind,
     checkpoint,
     global_record,
     route_timeout_s,
@@ -40,13 +54,17 @@ __all__ = [
     "format_table",
     "plot_route",
     "plot_scores",
+    "record_name",
     "route_file_id",
     "split_trace",
     "standstills",
+    "table_one",
     "write_results",
+    "write_trace",
 ]
 
-_TRACE_KEYS = ("trace", "route_xy")
+_TRACE_KEYS = ("trace", "route_xy", "arbiter")
+"""Bulky per-route series that go to ``traces/<route>.json``, not the results."""
 
 MIN_STANDSTILL_S = 2.0
 """Stand-stills shorter than this are not marked on the route plot."""
@@ -62,6 +80,15 @@ def route_file_id(record: dict[str, Any]) -> str:
     return str(record.get("lead", {}).get("route_file_id") or record["route_id"])
 
 
+def record_name(record: dict[str, Any], repetitions: int = 1) -> str:
+    """File name stem of a record's trace and plots: the route file's id, with
+    ``.<repetition>`` when the evaluation repeats routes."""
+    name = route_file_id(record)
+    if repetitions > 1:
+        name += f".{int(record.get('lead', {}).get('repetition', 0))}"
+    return name
+
+
 def split_trace(record: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """(record without bulky traces, the traces) of one route record."""
     lead = dict(record.get("lead", {}))
@@ -71,6 +98,15 @@ def split_trace(record: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]
     return slim, traces
 
 
+def write_trace(out_dir: Path, name: str, traces: dict[str, Any]) -> Path:
+    """``traces/<name>.json``: the world's trace (``[t, x, y, v, mode]`` every 10
+    ticks), the route's polyline and the arbiter's state samples."""
+    path = out_dir / "traces" / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"route_id": name, **traces}))
+    return path
+
+
 def write_results(
     out_dir: Path,
     records: list[dict[str, Any]],
@@ -78,65 +114,123 @@ def write_results(
     meta: dict[str, Any],
     sensors: Sequence[str] = (),
 ) -> Path:
-    """Write ``results.json`` and ``traces/<route>.json``; returns the results path.
+    """Write ``results.json`` (and ``traces/<route>.json`` of the records that
+    still carry their traces); returns the results path.
 
-    ``sensors`` are the agent's sensors under the Leaderboard 1.0 names.
+    ``sensors`` are the agent's sensors under the Leaderboard 1.0 names; the
+    file is replaced atomically, so an interrupted run always leaves a
+    readable checkpoint.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "traces").mkdir(exist_ok=True)
+    repetitions = int(meta.get("repetitions", 1))
     slim_records = []
     for record in records:
         slim, traces = split_trace(record)
         slim_records.append(slim)
         if traces:
-            name = route_file_id(record)
-            path = out_dir / "traces" / f"{name}.json"
-            path.write_text(json.dumps({"route_id": name, **traces}))
+            write_trace(out_dir, record_name(record, repetitions), traces)
     result = checkpoint(sorted(slim_records, key=lambda r: r["index"]), total, sensors)
     result["lead"] = meta
     path = out_dir / "results.json"
-    path.write_text(json.dumps(result, indent=2))
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(path)
     return path
 
 
-def format_table(records: list[dict[str, Any]], total: int) -> str:
-    """A fixed-width table of every route plus the global scores."""
+# --------------------------------------------------------------------------------------
+# The tables
+# --------------------------------------------------------------------------------------
 
-    def row(
-        route: str, status: str, ds: str, rc: str, ip: str, infr: str, secs: str
-    ) -> str:
-        return f"{route:<24} {status:<34} {ds:>6} {rc:>6} {ip:>5} {infr:>4} {secs:>7}"
+_KIND_SHORT = {
+    "collisions_pedestrian": "ped. collisions",
+    "collisions_vehicle": "veh. collisions",
+    "collisions_layout": "static collisions",
+    "red_light": "red lights",
+    "stop_infraction": "stop signs",
+    "outside_route_lanes": "off-lane",
+    "route_dev": "deviations",
+    "route_timeout": "timeouts",
+    "vehicle_blocked": "blocked",
+}
 
-    rows = [row("route", "status", "DS", "RC", "IP", "infr", "time s")]
+
+def _driven_km(record: dict[str, Any]) -> float:
+    return (
+        float(record["scores"]["score_route"])
+        / 100.0
+        * float(record["meta"].get("route_length", 0.0))
+        / 1000.0
+    )
+
+
+def format_table(
+    records: list[dict[str, Any]], total: int, repetitions: int = 1
+) -> str:
+    """Every route (status, DS, RC, IP, km driven, infractions, LLM decisions,
+    sim time), then :func:`table_one`."""
+    cols = (
+        f"{'route':<26} {'status':<32} {'DS':>6} {'RC':>6} {'IP':>5} {'km':>5} "
+        f"{'infr':>4} {'LLM':>3} {'time s':>7}"
+    )
+    rows = [cols, "-" * len(cols)]
     for r in sorted(records, key=lambda r: r["index"]):
         s = r["scores"]
         count = sum(len(v) for v in r["infractions"].values())
+        calls = len(r.get("lead", {}).get("decisions") or [])
         rows.append(
-            row(
-                route_file_id(r),
-                r["status"][:34],
-                f"{s['score_composed']:.1f}",
-                f"{s['score_route']:.1f}",
-                f"{s['score_penalty']:.2f}",
-                str(count),
-                f"{r['meta'].get('duration_game', 0.0):.1f}",
-            )
+            f"{record_name(r, repetitions)[:26]:<26} {str(r['status'])[:32]:<32} "
+            f"{s['score_composed']:6.1f} {s['score_route']:6.1f} "
+            f"{s['score_penalty']:5.2f} {_driven_km(r):5.2f} {count:4d} {calls:3d} "
+            f"{float(r['meta'].get('duration_game', 0.0)):7.1f}"
         )
-    g = global_record(records, total)["scores"]
-    rows.append("-" * len(rows[0]))
-    label = f"GLOBAL ({len(records)}/{total} routes)"
-    rows.append(
-        row(
-            label,
-            "",
-            f"{g['score_composed']:.2f}",
-            f"{g['score_route']:.2f}",
-            f"{g['score_penalty']:.2f}",
-            "",
-            "",
-        )
+    return "\n".join([*rows, "", table_one(records, total)])
+
+
+def table_one(records: list[dict[str, Any]], total: int) -> str:
+    """The global figures in the shape of the paper's Table I: DS, RC, IP (the
+    Leaderboard's means over all ``total`` routes, a missing one counting as 0),
+    route timeouts and agent blocked (count and per km), then the infractions of
+    each kind per driven km (count / km, the corrected Leaderboard rate)."""
+    g = global_record(records, total)
+    km = float(g["lead"]["driven_km"])
+    counts = {
+        str(kind): sum(len(r["infractions"].get(str(kind), [])) for r in records)
+        for kind in InfractionKind
+    }
+
+    def per_km(n: int) -> str:
+        return f"{n / km:.2f}/km" if km > 0 else "-"
+
+    s = g["scores"]
+    head = (
+        f"{'':<26} {'DS':>7} {'RC':>7} {'IP':>6} {'route timeouts':>16} "
+        f"{'agent blocked':>15} {'infractions':>13}"
     )
-    return "\n".join(rows)
+    timeouts, blocked = counts["route_timeout"], counts["vehicle_blocked"]
+    total_rate = g["lead"]["infractions_per_km_total"]
+    row = (
+        f"{f'GLOBAL ({len(records)}/{total} routes)':<26} "
+        f"{s['score_composed']:7.2f} {s['score_route']:7.2f} "
+        f"{s['score_penalty']:6.3f} {f'{timeouts} ({per_km(timeouts)})':>16} "
+        f"{f'{blocked} ({per_km(blocked)})':>15} "
+        f"{(f'{total_rate:.2f}/km' if total_rate is not None else '-'):>13}"
+    )
+    kinds = ", ".join(
+        f"{_KIND_SHORT[str(k)]} {counts[str(k)] / km if km > 0 else 0.0:.2f}"
+        for k in InfractionKind
+    )
+    return "\n".join(
+        [
+            head,
+            row,
+            f"per km over {km:.2f} km driven: {kinds}",
+            "DS driving score, RC route completion [%], IP infraction penalty "
+            "(Leaderboard 1.0, means over routes); infractions: penalised events "
+            "per driven km",
+        ]
+    )
 
 
 # --------------------------------------------------------------------------------------
@@ -248,21 +342,13 @@ def end_reason(record: dict[str, Any]) -> str:
 
 
 # --------------------------------------------------------------------------------------
-# Plots
+# The route's map
 # --------------------------------------------------------------------------------------
 
-_STAND_COLOUR = (255, 170, 0)
-_INFRACTION_COLOUR = (255, 40, 40)
-_ROUTE_COLOUR = (40, 120, 255)
+_STAND_COLOUR = (255, 255, 255)
+_ROUTE_COLOUR = (70, 130, 255)
+_SCENARIO_COLOUR = (255, 225, 120)
 _HEADER_BG = (250, 250, 250)
-_INK = (20, 20, 20)
-
-
-def _font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
-    try:
-        return ImageFont.load_default(size=size)
-    except (TypeError, OSError):  # a Pillow without FreeType: fixed small font
-        return ImageFont.load_default()
 
 
 class _MapFrame:
@@ -279,6 +365,9 @@ class _MapFrame:
     def px(self, x_m: float, y_m: float) -> tuple[float, float]:
         return (x_m - self.x0) * self.k, self.h - (y_m - self.y0) * self.k
 
+    def pts(self, xy: np.ndarray) -> list[tuple[float, float]]:
+        return [self.px(float(x), float(y)) for x, y in xy]
+
 
 @dataclass(frozen=True)
 class _Tag:
@@ -291,122 +380,142 @@ class _Tag:
     colour: tuple[int, int, int]
 
 
-class _Labels:
-    """Places labels beside their marks without overlapping each other."""
-
-    STROKE = 3
-
-    def __init__(self, draw: ImageDraw.ImageDraw, font: Any) -> None:
-        self.draw = draw
-        self.font = font
-        self.taken: list[tuple[float, float, float, float]] = []
-
-    def _size(self, text: str) -> tuple[float, float]:
-        left, top, right, bottom = self.draw.textbbox(
-            (0, 0), text, font=self.font, stroke_width=self.STROKE
-        )
-        return right - left, bottom - top
-
-    def place(self, tag: _Tag) -> None:
-        w, h = self._size(tag.text)
-        width, height = self.draw.im.size
-        gap = tag.r_px + 4
-        spots = [
-            (tag.u + gap, tag.v - h / 2),
-            (tag.u - gap - w, tag.v - h / 2),
-            (tag.u - w / 2, tag.v - gap - h),
-            (tag.u - w / 2, tag.v + gap),
-        ]
-        for step in (1, 2, 3, 4):
-            for side in (-1, 1):
-                dv = side * step * (h + 2)
-                spots += [
-                    (tag.u + gap, tag.v - h / 2 + dv),
-                    (tag.u - gap - w, tag.v - h / 2 + dv),
-                ]
-        inside = [
-            (x, y) for x, y in spots if 0 <= x <= width - w and 0 <= y <= height - h
-        ] or [
-            (
-                min(max(0.0, spots[0][0]), width - w),
-                min(max(0.0, spots[0][1]), height - h),
-            )
-        ]
-        for x, y in inside:
-            box = (x, y, x + w, y + h)
-            if not any(self._overlap(box, other) for other in self.taken):
-                break
-        else:
-            x, y = inside[0]
-        self.taken.append((x, y, x + w, y + h))
-        self.draw.text(
-            (x, y),
-            tag.text,
-            fill=tag.colour,
-            font=self.font,
-            stroke_width=self.STROKE,
-            stroke_fill=(0, 0, 0),
-        )
-
-    @staticmethod
-    def _overlap(a: tuple, b: tuple) -> bool:
-        return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
-
-
-def _ring(
-    draw: ImageDraw.ImageDraw, u: float, v: float, r: float, colour: tuple
-) -> None:
+def _ring(draw: ImageDraw.ImageDraw, u: float, v: float, r: float, colour) -> None:
+    draw.ellipse((u - r - 1, v - r - 1, u + r + 1, v + r + 1), outline=INK, width=5)
     draw.ellipse((u - r, v - r, u + r, v + r), outline=colour, width=3)
 
 
-def _cross(
-    draw: ImageDraw.ImageDraw, u: float, v: float, r: float, colour: tuple
-) -> None:
+def _cross(draw: ImageDraw.ImageDraw, u: float, v: float, r: float, colour) -> None:
     for du in (-r, r):
         draw.line((u - du, v - r, u + du, v + r), fill=(0, 0, 0), width=6)
         draw.line((u - du, v - r, u + du, v + r), fill=colour, width=3)
+
+
+def _diamond(draw: ImageDraw.ImageDraw, u: float, v: float, r: float, colour) -> None:
+    draw.polygon(
+        [(u, v - r), (u + r, v), (u, v + r), (u - r, v)], fill=colour, outline=INK
+    )
+
+
+def _triangle(draw: ImageDraw.ImageDraw, u: float, v: float, r: float, colour) -> None:
+    draw.polygon(
+        [(u, v - r), (u + r, v + 0.8 * r), (u - r, v + 0.8 * r)],
+        fill=colour,
+        outline=INK,
+    )
+
+
+def _at_time(trace: Sequence[Sequence[Any]], t_s: float) -> tuple[float, float]:
+    """The ego's position at sim time ``t_s``, interpolated on the trace."""
+    ts = np.array([float(r[0]) for r in trace])
+    xs = np.array([float(r[1]) for r in trace])
+    ys = np.array([float(r[2]) for r in trace])
+    return float(np.interp(t_s, ts, xs)), float(np.interp(t_s, ts, ys))
+
+
+def _along(route: np.ndarray, s_m: float) -> tuple[float, float] | None:
+    """The point ``s_m`` metres along the route polyline."""
+    if len(route) < 2:
+        return None
+    s = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(route, axis=0).T))))
+    return float(np.interp(s_m, s, route[:, 0])), float(np.interp(s_m, s, route[:, 1]))
+
+
+DECISION_MERGE_M = 8.0
+"""LLM decisions taking effect this close to the previous one share one mark."""
+
+
+def _decision_places(
+    trace: Sequence[Sequence[Any]], lead: dict[str, Any]
+) -> list[tuple[list[float], list[str], tuple[float, float]]]:
+    """(times, choices, where) of the LLM decisions, those in a row at one place
+    (a car waiting through several HOLDs) joined, placed where the ego was
+    when each took effect."""
+    out: list[tuple[list[float], list[str], tuple[float, float]]] = []
+    for _, effect_s, decision, _ in decision_times(lead.get("decisions") or []):
+        x, y = _at_time(trace, effect_s)
+        if out and math.dist(out[-1][2], (x, y)) < DECISION_MERGE_M:
+            out[-1][0].append(effect_s)
+            out[-1][1].append(decision)
+        else:
+            out.append(([effect_s], [decision], (x, y)))
+    return out
+
+
+def _draw_path(
+    draw: ImageDraw.ImageDraw,
+    frame: _MapFrame,
+    route: np.ndarray,
+    driven: np.ndarray,
+    modes: list[str],
+) -> None:
+    """The planned route, thin, under the driven path, thick and coloured by
+    mode, with a dark edge so that it reads on asphalt and grass alike."""
+    if len(route) >= 2:
+        draw.line(frame.pts(route), fill=_ROUTE_COLOUR, width=3, joint="curve")
+    if len(driven) < 2:
+        return
+    width = 5
+    draw.line(frame.pts(driven), fill=(0, 0, 0), width=width + 4, joint="curve")
+    start = 0
+    for i in range(1, len(driven) + 1):
+        if i == len(driven) or modes[i] != modes[start]:
+            seg = driven[max(start - 1, 0) : i]
+            if len(seg) >= 2:
+                draw.line(frame.pts(seg), fill=mode_colour(modes[start]), width=width)
+            start = i
 
 
 def _mark_map(
     image: Image.Image,
     frame: _MapFrame,
     record: dict[str, Any],
-    driven: np.ndarray,
+    trace: Sequence[Sequence[Any]],
     route: np.ndarray,
     stands: list[Standstill],
 ) -> None:
-    """Stand-stills, infractions, start and end, drawn on the town picture; the
-    labels go on last, the most telling first, so none covers another."""
+    """Scenarios, stand-stills, LLM decisions, infractions, start and end, drawn on
+    the town picture; the labels go on last, the most telling first, so that
+    none covers another."""
+    driven = np.array([[t[1], t[2]] for t in trace], float).reshape(-1, 2)
     draw = ImageDraw.Draw(image)
+    _draw_path(draw, frame, route, driven, [str(t[4]) for t in trace])
+    lead = record.get("lead", {})
     tags: list[_Tag] = []
     done = record["status"] == STATUS_COMPLETED
     end = driven[-1] if len(driven) else (route[0] if len(route) else None)
     if end is not None:
         u, v = frame.px(float(end[0]), float(end[1]))
         draw.rectangle(
-            (u - 7, v - 7, u + 7, v + 7), fill=(255, 255, 255), outline=_INK, width=2
+            (u - 7, v - 7, u + 7, v + 7), fill=(255, 255, 255), outline=INK, width=2
         )
         status = str(record["status"]).removeprefix("Failed - ")
         text = "END (completed)" if done else f"END: {status}"
         tags.append(_Tag(u, v, 8.0, text, (255, 255, 255)))
-    for event in record.get("lead", {}).get("events", []):
+    for event in lead.get("events", []):
         if event["kind"] in ("outside_route_lanes", "route_timeout"):
             continue  # not a place: the share is in the header, the end is marked
         u, v = frame.px(float(event["x_m"]), float(event["y_m"]))
-        _cross(draw, u, v, 9.0, _INFRACTION_COLOUR)
+        _cross(draw, u, v, 9.0, INFRACTION_COLOUR)
         what = _PLAIN_KIND.get(event["kind"], event["kind"])
         tags.append(
-            _Tag(
-                u,
-                v,
-                10.0,
-                f"{what} at t={event['sim_time_s']:.0f} s",
-                _INFRACTION_COLOUR,
-            )
+            _Tag(u, v, 10.0, f"{what} at t={event['sim_time_s']:.0f} s", (255, 90, 90))
         )
+    for times, choices, (x, y) in _decision_places(trace, lead):
+        u, v = frame.px(x, y)
+        _diamond(draw, u, v, 8.0, DECISION_COLOUR)
+        if len(choices) == 1:
+            text = f"LLM: {choices[0]} (t={times[0]:.0f} s)"
+        else:
+            text = (
+                f"LLM x{len(choices)} (t={times[0]:.0f}-{times[-1]:.0f} s): "
+                f"{choice_counts(choices)}"
+            )
+        tags.append(_Tag(u, v, 9.0, text, DECISION_COLOUR))
     if len(route):
         u, v = frame.px(float(route[0, 0]), float(route[0, 1]))
-        tags.append(_Tag(u, v, 4.0, "START", (120, 220, 255)))
+        draw.ellipse((u - 6, v - 6, u + 6, v + 6), fill=(120, 220, 255), outline=INK)
+        tags.append(_Tag(u, v, 6.0, "START", (120, 220, 255)))
         if not done:
             u, v = frame.px(float(route[-1, 0]), float(route[-1, 1]))
             tags.append(_Tag(u, v, 4.0, "GOAL", (255, 255, 255)))
@@ -418,12 +527,37 @@ def _mark_map(
         if stand.stops > 1:
             text += f" ({stand.stops} stops)"
         tags.append(_Tag(u, v, r, text, _STAND_COLOUR))
-    labels = _Labels(draw, _font(15))
+    for scenario in lead.get("scenarios", []):
+        at = _along(route, float(scenario["trigger_m"]))
+        if at is None:
+            continue
+        u, v = frame.px(*at)
+        _triangle(draw, u, v, 8.0, _SCENARIO_COLOUR)
+        words = str(scenario["type"]).replace("_", " ")
+        if not scenario.get("fired", True):
+            words += " (not reached)"
+        tags.append(_Tag(u, v, 9.0, f"scenario: {words}", _SCENARIO_COLOUR))
+    _scale_bar(draw, frame, image.height)
+    labels = Labels(draw, font(15))
     labels.taken += [
         (t.u - t.r_px, t.v - t.r_px, t.u + t.r_px, t.v + t.r_px) for t in tags
     ]
     for tag in tags:
-        labels.place(tag)
+        labels.place(tag.u, tag.v, tag.r_px, tag.text, tag.colour)
+
+
+def _scale_bar(draw: ImageDraw.ImageDraw, frame: _MapFrame, height: int) -> None:
+    """A bar of a round length in metres at the bottom left of the map."""
+    metres = next(m for m in (10, 20, 50, 100, 200, 500, 1000) if m * frame.k >= 60)
+    x0, y = 14.0, height - 18.0
+    x1 = x0 + metres * frame.k
+    draw.rectangle((x0 - 6, y - 22, x1 + 8, y + 8), fill=(255, 255, 255))
+    draw.line((x0, y, x1, y), fill=INK, width=3)
+    for x in (x0, x1):
+        draw.line((x, y - 5, x, y + 5), fill=INK, width=2)
+    draw.text(
+        ((x0 + x1) / 2, y - 4), f"{metres} m", fill=INK, font=font(13), anchor="mb"
+    )
 
 
 def _header(record: dict[str, Any], stands: list[Standstill]) -> list[str]:
@@ -431,8 +565,11 @@ def _header(record: dict[str, Any], stands: list[Standstill]) -> list[str]:
     lead = record.get("lead", {})
     meta = record.get("meta", {})
     length_m = float(meta.get("route_length", 0.0))
+    rep = lead.get("repetition")
+    title = f"{route_file_id(record)}  ({record['route_id']}, {lead.get('town', '?')}"
+    title += f", repetition {rep}, seed {lead.get('seed')})" if rep else ")"
     lines = [
-        f"{route_file_id(record)}  ({record['route_id']}, {lead.get('town', '?')})",
+        title,
         f"driving score {s['score_composed']:.1f}  =  route completion "
         f"{s['score_route']:.1f} %  x  infraction penalty {s['score_penalty']:.2f}"
         f"     sim time {float(meta.get('duration_game', 0.0)):.0f} s of "
@@ -464,22 +601,52 @@ def _header(record: dict[str, Any], stands: list[Standstill]) -> list[str]:
         )
     else:
         lines.append(f"never stood still for {MIN_STANDSTILL_S:.0f} s or more")
+    decisions = decision_times(lead.get("decisions") or [])
+    if decisions:
+        first, last = decisions[0][1], decisions[-1][1]
+        when = (
+            f"at t={first:.0f} s"
+            if len(decisions) == 1
+            else (f"from t={first:.0f} s to {last:.0f} s")
+        )
+        lines.append(
+            f"LLM consulted {len(decisions)} time(s) {when}: "
+            f"{choice_counts([d for _, _, d, _ in decisions])}"
+        )
+    modes = lead.get("mode_time_s") or {}
+    if len(modes) > 1:
+        lines.append(
+            "sim time per mode: "
+            + ", ".join(f"{m} {sec:.0f} s" for m, sec in modes.items() if sec)
+        )
     return lines
 
 
-def _legend(modes: list[str]) -> list[tuple[str, str, tuple[int, int, int]]]:
-    """(symbol, text, colour) of every mark in the picture."""
-    from services.sim.world.graphics import MODE_COLOURS
-
+def _legend(
+    modes: list[str], record: dict[str, Any]
+) -> list[tuple[str, str, tuple[int, int, int]]]:
+    """(symbol, text, colour) of every kind of mark in the picture."""
+    lead = record.get("lead", {})
     items = [("line", "planned route", _ROUTE_COLOUR)]
-    for mode in modes:
-        name = mode or "driver"
-        items.append(
-            ("line", f"driven path: {name}", MODE_COLOURS.get(mode, (255, 255, 255)))
-        )
     items += [
-        ("ring", "ego stood still (label: how long, from when)", _STAND_COLOUR),
-        ("cross", "infraction (label: what, sim time)", _INFRACTION_COLOUR),
+        ("line", f"driven: {mode_words(mode)}", mode_colour(mode))
+        for mode in modes_in_order(modes)
+    ]
+    items.append(
+        ("ring", "ego stood still (label: how long, from when)", _STAND_COLOUR)
+    )
+    items.append(("cross", "infraction (label: what, sim time)", INFRACTION_COLOUR))
+    if lead.get("decisions"):
+        items.append(
+            (
+                "diamond",
+                "LLM decision takes effect (label: its choice)",
+                DECISION_COLOUR,
+            )
+        )
+    if lead.get("scenarios"):
+        items.append(("triangle", "scenario trigger point", _SCENARIO_COLOUR))
+    items += [
         ("square", "where the route ended (GOAL: where it should)", (255, 255, 255)),
         ("dot", "junction dots: signal lamps (at t = 0), stop signs", (200, 0, 0)),
     ]
@@ -490,8 +657,9 @@ def plot_route(
     record: dict[str, Any], traces: dict[str, Any], out: Path, town: Town
 ) -> Path | None:
     """The route's picture: the town, the planned and driven path (coloured by who
-    drove), and marks for stand-stills, infractions, start and end, under a header
-    with the scores and why the route ended. Returns None without a trace."""
+    drove), and marks for stand-stills, infractions, LLM decisions, scenarios,
+    start and end, under a header with the scores and why the route ended.
+    Returns None without a trace."""
     from services.sim.world.graphics import render_town
 
     trace = traces.get("trace") or []
@@ -503,29 +671,19 @@ def plot_route(
     pts = np.vstack([p for p in (route, driven) if len(p)])
     lo, hi = pts.min(axis=0) - PLOT_MARGIN_M, pts.max(axis=0) + PLOT_MARGIN_M
     bounds = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
-    render_town(
-        town,
-        out,
-        route=route if len(route) >= 2 else None,
-        driven=driven,
-        driven_modes=modes,
-        bounds=bounds,
-        px_per_m=PLOT_PX_PER_M,
-        max_px=PLOT_MAX_PX,
-    )
+    render_town(town, out, bounds=bounds, px_per_m=PLOT_PX_PER_M, max_px=PLOT_MAX_PX)
     picture = Image.open(out).convert("RGB")
     stands = standstills(trace)
     _mark_map(
         picture,
         _MapFrame(bounds, PLOT_PX_PER_M, PLOT_MAX_PX),
         record,
-        driven,
+        trace,
         route,
         stands,
     )
-
     lines = _header(record, stands)
-    legend = _legend(list(dict.fromkeys(modes)))
+    legend = _legend(modes, record)
     _sheet(picture, lines, legend, record["status"] == STATUS_COMPLETED).save(out)
     return out
 
@@ -534,18 +692,20 @@ def _legend_symbol(
     draw: ImageDraw.ImageDraw, x: float, y: float, symbol: str, colour: tuple
 ) -> None:
     if symbol == "line":
-        draw.line((x, y, x + 28, y), fill=colour, width=5)
+        draw.line((x, y, x + 28, y), fill=(0, 0, 0), width=8)
+        draw.line((x + 1, y, x + 27, y), fill=colour, width=5)
     elif symbol == "ring":
-        draw.ellipse((x + 6, y - 8, x + 22, y + 8), outline=colour, width=3)
+        _ring(draw, x + 14, y, 7, colour)
     elif symbol == "cross":
-        draw.line((x + 7, y - 7, x + 21, y + 7), fill=colour, width=3)
-        draw.line((x + 7, y + 7, x + 21, y - 7), fill=colour, width=3)
+        _cross(draw, x + 14, y, 7, colour)
+    elif symbol == "diamond":
+        _diamond(draw, x + 14, y, 8, colour)
+    elif symbol == "triangle":
+        _triangle(draw, x + 14, y, 8, colour)
     elif symbol == "square":
-        draw.rectangle(
-            (x + 7, y - 7, x + 21, y + 7), fill=colour, outline=_INK, width=2
-        )
+        draw.rectangle((x + 7, y - 7, x + 21, y + 7), fill=colour, outline=INK, width=2)
     else:
-        draw.ellipse((x + 9, y - 5, x + 19, y + 5), fill=colour, outline=_INK)
+        draw.ellipse((x + 9, y - 5, x + 19, y + 5), fill=colour, outline=INK)
 
 
 def _sheet(
@@ -555,8 +715,10 @@ def _sheet(
     ended_ok: bool,
 ) -> Image.Image:
     """The map picture between a header (``lines``; the first is the title, the
-    third says how the route ended) and a legend that wraps to the width."""
-    head_font, body_font = _font(20), _font(15)
+    third says how the route ended) and a legend that wraps to the width. The
+    legend sits on the map's dark grass colour, so that its symbols look as they
+    do on the map."""
+    head_font, body_font = font(20), font(15)
     probe = ImageDraw.Draw(picture)
     line_h, pad, symbol_w, gap = 22, 10, 36, 28
     text_w = [probe.textlength(text, font=body_font) for _, text, _ in legend]
@@ -575,43 +737,99 @@ def _sheet(
     sheet = Image.new("RGB", (width, head_h + picture.height + legend_h), _HEADER_BG)
     sheet.paste(picture, (0, head_h))
     draw = ImageDraw.Draw(sheet)
-    draw.text((pad, pad), lines[0], fill=_INK, font=head_font)
+    top = head_h + picture.height
+    draw.rectangle((0, top, width, top + legend_h), fill=(70, 84, 64))
+    draw.text((pad, pad), lines[0], fill=INK, font=head_font)
     for i, text in enumerate(lines[1:]):
-        colour = _INK if i != 1 else ((0, 120, 40) if ended_ok else (190, 0, 0))
+        colour = INK if i != 1 else ((0, 120, 40) if ended_ok else (190, 0, 0))
         draw.text((pad, pad + 28 + i * line_h), text, fill=colour, font=body_font)
-    top = head_h + picture.height + pad
     for (symbol, text, colour), (x, row) in zip(legend, spots, strict=True):
-        y = top + row * line_h + 8
+        y = top + pad + row * line_h + 8
         _legend_symbol(draw, x, y, symbol, colour)
-        draw.text((x + symbol_w, y - 9), text, fill=_INK, font=body_font)
+        draw.text((x + symbol_w, y - 9), text, fill=(255, 255, 255), font=body_font)
     return sheet
 
 
-def plot_scores(records: list[dict[str, Any]], out: Path) -> Path:
-    """Bars of DS and RC per route."""
+# --------------------------------------------------------------------------------------
+# The run's score bars
+# --------------------------------------------------------------------------------------
+
+_RC_COLOUR = (200, 200, 200)
+_DS_COLOUR = (40, 110, 230)
+
+
+def plot_scores(
+    records: list[dict[str, Any]],
+    out: Path,
+    total: int | None = None,
+    title: str = "",
+    repetitions: int = 1,
+) -> Path:
+    """Bars per route: route completion (grey, behind) and driving score (blue,
+    in front) on a 0-100 scale, the IP and the status beside them, and the
+    global means (the Leaderboard's, over ``total`` routes) as the last row."""
     records = sorted(records, key=lambda r: r["index"])
-    n = max(len(records), 1)
-    row_h, left, width = 22, 190, 520
-    img = Image.new("RGB", (left + width + 80, 40 + n * row_h), (255, 255, 255))
+    total = total or max(len(records), 1)
+    rows = [
+        (record_name(r, repetitions), r["scores"], str(r["status"])) for r in records
+    ]
+    if records:
+        g = global_record(records, total)["scores"]
+        rows.append((f"GLOBAL ({len(records)}/{total})", g, ""))
+    body, small, head = font(15), font(13), font(20)
+    probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    left = int(max([probe.textlength(n, font=body) for n, _, _ in rows] + [120]) + 24)
+    bar_w, row_h, top = 600, 30, 84
+    width = left + bar_w + 380
+    img = Image.new("RGB", (width, top + len(rows) * row_h + 70), (255, 255, 255))
     d = ImageDraw.Draw(img)
-    font = ImageFont.load_default()
+    d.text((10, 10), title or "Scores per route", fill=INK, font=head)
+    d.rectangle((10, 44, 34, 58), fill=_RC_COLOUR)
+    d.text((40, 51), "route completion RC [%]", fill=INK, font=body, anchor="lm")
+    d.rectangle((250, 46, 274, 56), fill=_DS_COLOUR)
     d.text(
-        (10, 10),
-        "driving score (blue) and route completion (grey) per route",
-        fill=(0, 0, 0),
-        font=font,
+        (280, 51),
+        "driving score DS = RC x infraction penalty IP",
+        fill=INK,
+        font=body,
+        anchor="lm",
     )
-    for i, r in enumerate(records):
-        y = 34 + i * row_h
-        ds, rc = r["scores"]["score_composed"], r["scores"]["score_route"]
-        d.text((10, y + 4), route_file_id(r)[:28], fill=(0, 0, 0), font=font)
+    bottom = top + len(rows) * row_h
+    for pct in range(0, 101, 10):
+        x = left + bar_w * pct / 100
+        d.line((x, top - 4, x, bottom), fill=(225, 225, 225))
+        d.text((x, bottom + 6), str(pct), fill=INK, font=small, anchor="mt")
+    d.text(
+        (left + bar_w / 2, bottom + 26),
+        "score (0-100)",
+        fill=INK,
+        font=body,
+        anchor="mt",
+    )
+    for i, (name, s, status) in enumerate(rows):
+        y = top + i * row_h
+        if not status:
+            d.line((10, y, width - 10, y), fill=(120, 120, 120))
+        ds, rc = float(s["score_composed"]), float(s["score_route"])
+        d.text((10, y + row_h / 2), name, fill=INK, font=body, anchor="lm")
         d.rectangle(
-            (left, y + 2, left + width * rc / 100, y + row_h - 4), fill=(200, 200, 200)
+            (left, y + 4, left + bar_w * rc / 100, y + row_h - 4), fill=_RC_COLOUR
         )
         d.rectangle(
-            (left, y + 6, left + width * ds / 100, y + row_h - 8), fill=(40, 110, 230)
+            (left, y + 9, left + bar_w * ds / 100, y + row_h - 9), fill=_DS_COLOUR
         )
-        d.text((left + width + 8, y + 4), f"{ds:5.1f}", fill=(0, 0, 0), font=font)
+        text = f"DS {ds:5.1f}  RC {rc:5.1f}  IP {float(s['score_penalty']):.2f}"
+        d.text(
+            (left + bar_w + 10, y + row_h / 2), text, fill=INK, font=body, anchor="lm"
+        )
+        if status and status != STATUS_COMPLETED:
+            d.text(
+                (left + bar_w + 230, y + row_h / 2),
+                status.removeprefix("Failed - ")[:22],
+                fill=(190, 0, 0),
+                font=small,
+                anchor="lm",
+            )
     out.parent.mkdir(parents=True, exist_ok=True)
     img.save(out)
     return out

@@ -5,14 +5,18 @@ loads a route on ``sim/admin`` (the reply carries the route's length and
 Leaderboard time budget, from which the wall-clock limit follows), asks
 ``sim/map`` for the town when the caller wants to draw it, starts the
 route, polls its status until it ends, then fetches the Leaderboard record
-and names it as Leaderboard 1.0 does (``RouteScenario_<n>``).
+and names it as Leaderboard 1.0 does (``RouteScenario_<n>``). With a
+:class:`~services.eval.watch.RunWatch` it also keeps the run's arbiter
+states for the route's timeline and feeds the live display.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from schemas.route import RouteSpec
 from schemas.sim import (
@@ -22,15 +26,23 @@ from schemas.sim import (
     MapData,
     MapRequest,
     SimState,
+    SimStatus,
     TimeMode,
 )
 from schemas.topics import ADMIN, MAP
 from services.common.bus import Bus
 from services.common.errors import QueryError
 from services.common.log import get_logger
+from services.eval.watch import Live, RunWatch
 from services.sim.scoring import InfractionKind
 
-__all__ = ["RouteOutcome", "drive_route", "leaderboard_route_id", "wall_limit_s"]
+__all__ = [
+    "Interrupted",
+    "RouteOutcome",
+    "drive_route",
+    "leaderboard_route_id",
+    "wall_limit_s",
+]
 
 _log = get_logger(__name__)
 
@@ -40,6 +52,10 @@ WALL_PER_SIM_S = 2.0
 """Wall-clock seconds allowed per second of the route's sim-time budget."""
 WALL_EXTRA_S = 120.0
 """Wall-clock seconds allowed on top, for start-up and a slow machine."""
+
+
+class Interrupted(Exception):
+    """The evaluation was interrupted while this route ran (it was stopped)."""
 
 
 @dataclass
@@ -79,12 +95,22 @@ def _failed_record(route: RouteSpec, index: int, status: str) -> dict:
     }
 
 
-def _named(record: dict, route: RouteSpec, index: int, route_number: int) -> dict:
+def _named(
+    record: dict,
+    route: RouteSpec,
+    index: int,
+    route_number: int,
+    repetition: int,
+    seed: int,
+) -> dict:
     """The record under its Leaderboard name and evaluation index, with the route
-    file's id kept beside it in ``lead``."""
+    file's id, the repetition and the seed kept beside it in ``lead``."""
     record["index"] = index
     record["route_id"] = leaderboard_route_id(route_number)
-    record.setdefault("lead", {})["route_file_id"] = route.id
+    lead = record.setdefault("lead", {})
+    lead["route_file_id"] = route.id
+    lead["repetition"] = repetition
+    lead["seed"] = seed
     return record
 
 
@@ -102,10 +128,13 @@ def drive_route(
     index: int,
     *,
     route_number: int | None = None,
+    repetition: int = 0,
     seed: int,
     time_mode: TimeMode = TimeMode.LOCKSTEP,
     want_map: bool = False,
-    on_progress: Callable[[float, float], None] | None = None,
+    watch: RunWatch | None = None,
+    on_status: Callable[[SimStatus, Live | None], None] | None = None,
+    cancel: threading.Event | None = None,
 ) -> RouteOutcome:
     """Run one route to its end and return its record (never hangs).
 
@@ -113,16 +142,29 @@ def drive_route(
         index: position of the route in this evaluation (the record's ``index``).
         route_number: position of the route in its file, the ``<n>`` of its
             ``RouteScenario_<n>`` id (default: ``index``).
+        repetition: which repetition of the route this is (kept in ``lead``).
         want_map: also fetch the town's map from ``sim/map`` (for the plots).
+        watch: follows the run's arbiter and events; its samples go into the
+            record's ``lead.arbiter`` (a trace, written beside the results).
+        on_status: called at every poll with the world's status and the
+            watch's live figures.
+        cancel: once set, the route is stopped and :class:`Interrupted` raised.
+
+    Raises:
+        Interrupted: ``cancel`` was set before the route ended.
     """
     started = time.monotonic()
     number = index if route_number is None else route_number
     town_map: MapData | None = None
 
+    def named(record: dict) -> dict:
+        return _named(record, route, index, number, repetition, seed)
+
     def failed(status: str, wall_s: float = 0.0) -> RouteOutcome:
-        record = _named(_failed_record(route, index, status), route, index, number)
+        record = named(_failed_record(route, index, status))
         return RouteOutcome(route, record, wall_s, town_map)
 
+    arbiter: dict[str, Any] | None = None
     try:
         if not bus.wait_for_server(ADMIN, 30.0):
             raise QueryError("no world service answers sim/admin")
@@ -134,16 +176,25 @@ def drive_route(
         limit_s = wall_limit_s(reply.status.route_timeout_s)
         if want_map:
             town_map = _fetch_map(bus, route)
+        if watch is not None:
+            watch.begin(route.id)
         reply = _admin(bus, AdminOp.START)
         if not reply.ok:
             return failed(f"Failed - {reply.message}")
         deadline = started + limit_s
         while True:
             status = _admin(bus, AdminOp.STATUS).status
-            if on_progress is not None:
-                on_progress(status.route_progress_pct, status.sim_time_s)
+            live = None
+            if watch is not None:
+                watch.poll()
+                live = watch.live()
+            if on_status is not None:
+                on_status(status, live)
             if status.state is SimState.ENDED:
                 break
+            if cancel is not None and cancel.is_set():
+                _admin(bus, AdminOp.STOP)
+                raise Interrupted(route.id)
             if time.monotonic() > deadline:
                 _log.warning(
                     "route exceeded its wall-clock limit",
@@ -154,17 +205,18 @@ def drive_route(
                 break
             time.sleep(POLL_S)
         result = _admin(bus, AdminOp.RESULTS)
+        if watch is not None:
+            arbiter = watch.finish()
         record = (
             result.record.model_dump(mode="python")
             if result.ok and result.record is not None
             else _failed_record(route, index, "Failed - Simulation crashed")
         )
     except QueryError as exc:
+        if cancel is not None and cancel.is_set():
+            raise Interrupted(route.id) from exc
         _log.error("route failed on the bus", route=route.id, error=str(exc))
         return failed("Failed - Simulation crashed", time.monotonic() - started)
-    return RouteOutcome(
-        route,
-        _named(record, route, index, number),
-        time.monotonic() - started,
-        town_map,
-    )
+    if arbiter is not None and arbiter["rows"]:
+        record.setdefault("lead", {})["arbiter"] = arbiter
+    return RouteOutcome(route, named(record), time.monotonic() - started, town_map)

@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 from pathlib import Path
 
 import pytest
 
+from services.eval import ablation
 from services.eval.ablation import (
     ablation_table,
     plot_ablation,
     relative_change_pct,
     summarise,
 )
-from services.sim.scoring import STATUS_BLOCKED, STATUS_COMPLETED
+from services.eval.report import write_results
+from services.sim.scoring import STATUS_BLOCKED, STATUS_COMPLETED, InfractionKind
+
+ROUTE_IDS = ["a", "b"]
 
 
 def record(
@@ -27,18 +32,25 @@ def record(
     collisions: int = 0,
     modes: dict[str, float] | None = None,
 ) -> dict:
+    number = ROUTE_IDS.index(route_id)
     return {
-        "index": 0,
-        "route_id": route_id,
+        "index": number,
+        # named as lead eval names them: the Leaderboard's id, the file's beside it
+        "route_id": f"RouteScenario_{number}",
         "status": status,
-        "infractions": {"collisions_vehicle": ["hit"] * collisions},
+        "infractions": {str(k): [] for k in InfractionKind}
+        | {"collisions_vehicle": ["hit"] * collisions},
         "scores": {
             "score_route": rc,
             "score_penalty": penalty,
             "score_composed": rc * penalty,
         },
-        "meta": {"route_length": length_m, "duration_game": time_s},
-        "lead": {"mode_time_s": modes or {"e2e": time_s}},
+        "meta": {
+            "route_length": length_m,
+            "duration_game": time_s,
+            "duration_system": time_s / 10,
+        },
+        "lead": {"mode_time_s": modes or {"e2e": time_s}, "route_file_id": route_id},
     }
 
 
@@ -112,3 +124,48 @@ def test_relative_change_undefined_without_a_base() -> None:
     assert relative_change_pct(None, 3.0) is None
     assert relative_change_pct(0.0, 3.0) is None
     assert math.isclose(relative_change_pct(200.0, 150.0) or 0.0, -25.0)
+
+
+def test_ablation_json_and_the_printed_table_agree_with_the_agents_results(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``lead ablation --resume`` over finished per-agent runs: what it writes and
+    prints are the figures of those runs' ``results.json``."""
+    routes = tmp_path / "routes.yaml"
+    routes.write_text(
+        "routes:\n"
+        + "".join(f"  - {{id: {r}, town: town02, path: [a1, b1]}}\n" for r in ROUTE_IDS)
+    )
+    out = tmp_path / "abl"
+    for agent, by_seed in runs().items():
+        for seed, records in by_seed.items():
+            write_results(out / f"{agent}-seed{seed}", records, 2, {"agent": agent})
+    code = ablation.main(
+        ["--routes", str(routes), "--seeds", "0", "1", "--out", str(out), "--resume"]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    data = json.loads((out / "ablation.json").read_text())
+    expected = summarise(runs(), ROUTE_IDS)
+    for name in ROUTE_IDS:
+        for agent in ("ad", "lead"):
+            got, want = data["routes"][name][agent], expected["routes"][name][agent]
+            assert got["rc"]["mean"] == pytest.approx(want.rc.mean)
+            assert got["ds"]["mean"] == pytest.approx(want.ds.mean)
+            assert got["time_per_km_s"]["mean"] == pytest.approx(
+                want.time_per_km_s.mean
+            )
+    assert data["routes"]["a"]["ad"]["rc"]["mean"] == pytest.approx(45.0)
+    assert data["routes"]["a"]["lead"]["ds"]["mean"] == pytest.approx(90.0)
+    overall = data["overall"]
+    rc_ad = statistics.mean([(50 + 100) / 2, (40 + 100) / 2])
+    rc_lead = 100.0
+    assert overall["ad"]["rc"]["mean"] == pytest.approx(rc_ad)
+    assert overall["change"]["rc_pct"] == pytest.approx((rc_lead - rc_ad) / rc_ad * 100)
+    # the printed changes are those of the file, per route and overall
+    for block in (*data["routes"].values(), overall):
+        assert f"RC {block['change']['rc_pct']:+.1f}%" in printed
+        assert f"traversal time per km {block['change']['time_per_km_pct']:+.1f}%" in (
+            printed
+        )
+    assert (out / "ablation.png").stat().st_size > 10_000
