@@ -478,6 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from services.eval.main import EXIT_INTERRUPTED
     from services.eval.main import main as eval_main
     from services.sim.routes_file import RouteFileError, load_routes
 
@@ -511,7 +512,11 @@ def main(argv: list[str] | None = None) -> int:
                     f"lead ablation: {LABELS[agent]} seed {seed} -> {run_dir}",
                     flush=True,
                 )
-                eval_main(argv_eval)
+                if eval_main(argv_eval) == EXIT_INTERRUPTED:
+                    print(
+                        "lead ablation: interrupted (--resume goes on)", file=sys.stderr
+                    )
+                    return EXIT_INTERRUPTED
             if not results.exists():
                 print(f"lead ablation: {results} missing", file=sys.stderr)
                 return 1

@@ -361,7 +361,17 @@ def _drive_all(
     for item in todo:
         work.put(item)
 
+    ended = [0]
+    ended_lock = threading.Lock()
+
     def runner(slot: int) -> None:
+        try:
+            drive(slot)
+        finally:
+            with ended_lock:
+                ended[0] += 1
+
+    def drive(slot: int) -> None:
         bus, watch = buses[slot], watches[slot]
         while not cancel.is_set():
             try:
@@ -413,21 +423,47 @@ def _drive_all(
     ]
     for thread in threads:
         thread.start()
+
+    def all_ended() -> bool:
+        with ended_lock:
+            return ended[0] == len(threads)
+
+    # polled with sleep, not Thread.join: a KeyboardInterrupt inside join()
+    # can leave a running thread marked as stopped (CPython bpo-45274)
     try:
-        for thread in threads:
-            while thread.is_alive():
-                thread.join(0.5)
+        while not all_ended():
+            time.sleep(0.2)
     except KeyboardInterrupt:
         cancel.set()
         ev.progress.note("lead eval: interrupted; stopping the routes in progress")
         deadline = time.monotonic() + STOP_WAIT_S
-        for thread in threads:
-            thread.join(max(0.0, deadline - time.monotonic()))
+        while not all_ended() and time.monotonic() < deadline:
+            time.sleep(0.1)
         raise
 
 
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
+class _Interrupts:
+    """SIGINT and SIGTERM stop the evaluation the same way, once: the first
+    raises KeyboardInterrupt in the main thread (the routes in progress are
+    stopped, what finished is written); later ones are ignored, so that a
+    second Ctrl-C or the TERM of a wrapper script does not cut the shutdown
+    short. Installed explicitly: a process started in the background by a
+    shell inherits SIGINT ignored."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.count = 0
+        self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.count += 1
+        if self.count == 1:
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -497,7 +533,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     cancel = threading.Event()
     interrupted = False
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    interrupts = _Interrupts()
     try:
         if todo:
             if args.join:
@@ -526,10 +562,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     except RuntimeError as exc:
         progress.close()
+        interrupts.restore()
         print(f"lead eval: {exc}", file=sys.stderr)
         return 1
     finally:
-        signal.signal(signal.SIGTERM, previous)
         progress.close()
         for bus in buses:
             bus.close()
@@ -554,6 +590,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nresults: {path}")
     summary = json.loads(path.read_text())["_checkpoint"]["global_record"]["scores"]
     _log.info("evaluation done", **summary)
+    interrupts.restore()
     if interrupted:
         return EXIT_INTERRUPTED
     return 0 if len(records) == len(runs) else 1
