@@ -18,6 +18,10 @@
 #   --realtime       tick at wall-clock 20 Hz instead of lockstep
 #   --connect EP     join the router at EP (e.g. tcp/10.0.0.5:7447) instead of
 #                    starting one here
+#   --zenoh-config F zenoh config (json5) of every session started here, e.g. a
+#                    user and password for a router with accounts (not used by
+#                    a router started here)
+#   --checkpoint PT  planner weights (default: the shipped checkpoint)
 #   --out DIR        results folder (default runs/run_all-<time>)
 #   --no-record      no MCAP recordings
 # Environment (flags win): LEAD_AGENT, LEAD_ROUTES, LEAD_WORKERS, LEAD_OUT,
@@ -34,6 +38,8 @@ BASE_URL=""
 MODEL=""
 REALTIME=0
 CONNECT=""
+CHECKPOINT=""
+ZENOH_CONFIG=""
 RECORD=1
 
 usage() { sed -n '2,/^set -euo/p' "${BASH_SOURCE[0]}" | sed '$d; s/^# \{0,1\}//'; }
@@ -48,6 +54,8 @@ while [ "$#" -gt 0 ]; do
     --model) need "$@"; MODEL="$2"; shift 2 ;;
     --realtime) REALTIME=1; shift ;;
     --connect) need "$@"; CONNECT="$2"; shift 2 ;;
+    --checkpoint) need "$@"; CHECKPOINT="$2"; shift 2 ;;
+    --zenoh-config) need "$@"; ZENOH_CONFIG="$2"; shift 2 ;;
     --out) need "$@"; OUT="$2"; shift 2 ;;
     --no-record) RECORD=0; shift ;;
     -h|--help) usage; exit 0 ;;
@@ -80,6 +88,7 @@ else
 fi
 cd "$ROOT"
 [ -f "$ROUTES" ] || { echo "run_all: no route file $ROUTES" >&2; exit 2; }
+[ -z "$ZENOH_CONFIG" ] || [ -f "$ZENOH_CONFIG" ] || { echo "run_all: no zenoh config $ZENOH_CONFIG" >&2; exit 2; }
 
 OUT="${OUT:-runs/run_all-$(date +%Y%m%d-%H%M%S)}"
 if [ -n "$CONNECT" ]; then
@@ -147,6 +156,9 @@ start() {  # start NAME READY-TEXT ARGS...: run `lead ARGS` in the background, w
 }
 
 session=(--connect "$ENDPOINT" --run "$RUN" --log-json)
+[ -n "$ZENOH_CONFIG" ] && session+=(--config "$ZENOH_CONFIG")
+planner=(planner)
+[ -n "$CHECKPOINT" ] && planner+=(--checkpoint "$CHECKPOINT")
 if [ -z "$CONNECT" ]; then
   start router "router ready" router --listen "$ENDPOINT"
 fi
@@ -156,7 +168,7 @@ case "$AGENT" in
     start expert "expert ready" expert "${session[@]}"
     ;;
   ad)
-    start planner "planner ready" planner "${session[@]}"
+    start planner "planner ready" "${planner[@]}" "${session[@]}"
     start arbiter "arbiter ready" arbiter --no-llm "${session[@]}"
     ;;
   lead)
@@ -165,12 +177,13 @@ case "$AGENT" in
     for k in $(seq 0 $((WORKERS - 1))); do
       start "worker-$k" "worker ready" worker --id "$RUN-w$k" "${backend[@]}" "${session[@]}"
     done
-    start planner "planner ready" planner "${session[@]}"
+    start planner "planner ready" "${planner[@]}" "${session[@]}"
     start arbiter "arbiter ready" arbiter "${session[@]}"
     ;;
 esac
 
 eval_args=(--join --connect "$ENDPOINT" --run "$RUN" --routes "$ROUTES" --agent "$AGENT" --out "$OUT")
+[ -n "$ZENOH_CONFIG" ] && eval_args+=(--config "$ZENOH_CONFIG")
 [ "$RECORD" = 1 ] && eval_args+=(--record)
 [ "$REALTIME" = 1 ] && eval_args+=(--time-mode realtime)
 echo "run_all: driving $ROUTES with the $AGENT stack (results in $OUT)"

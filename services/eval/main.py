@@ -168,6 +168,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--run", default="default", help="run id of the joined stack")
     p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="JSON5",
+        help="zenoh config of every session this evaluation opens and starts "
+        "(e.g. a user and password for a router with accounts)",
+    )
+    p.add_argument(
         "--time-mode",
         choices=[m.value for m in TimeMode],
         default=TimeMode.LOCKSTEP.value,
@@ -184,11 +192,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _start_stack(
-    group: ProcessGroup, endpoint: str, run: str, agent: str, workers: int = 2
+    group: ProcessGroup,
+    endpoint: str,
+    run: str,
+    agent: str,
+    workers: int = 2,
+    config: Path | None = None,
 ) -> None:
     """Start one world service and the stack of ``agent`` on run id ``run``
     (separate processes)."""
     common = ["--connect", endpoint, "--run", run, "--log-json"]
+    if config is not None:
+        common += ["--config", str(config)]
     sim = group.start_lead(f"sim-{run}", "sim", *common)
     # (log name, ready marker, command line)
     if agent == "expert":
@@ -331,13 +346,19 @@ def _load_earlier(
     return resumable(runs, records), float(before.get("wall_s", 0.0))
 
 
-def _recorder(endpoint: str, run_id: str, path: Path, sensors: bool) -> Any:
+def _session(endpoint: str, config: Path | None) -> ZenohSettings:
+    return ZenohSettings(mode="peer", connect=[endpoint], config_file=config)
+
+
+def _recorder(
+    endpoint: str, config: Path | None, run_id: str, path: Path, sensors: bool
+) -> Any:
     """A recording of one route on its own session (closed with the recorder,
     so the world stops rendering for it when the route is done)."""
     from services.common.zenoh_bus import ZenohBus
     from services.viz.recorder import Recorder
 
-    bus = ZenohBus(ZenohSettings(mode="peer", connect=[endpoint]), run=run_id)
+    bus = ZenohBus(_session(endpoint, config), run=run_id)
     try:
         recorder = Recorder(bus, path, sensors=sensors, overwrite=True)
     except Exception:
@@ -384,6 +405,7 @@ def _drive_all(
                 try:
                     recording = _recorder(
                         endpoint,
+                        args.config,
                         bus.run,
                         ev.out / "recordings" / f"{run.name}.mcap",
                         sensors=args.agent != "expert",
@@ -545,11 +567,11 @@ def main(argv: list[str] | None = None) -> int:
                 group.wait_ready(router, "router ready")
                 run_ids = [f"eval{os.getpid()}-{k}" for k in range(parallel)]
                 for run_id in run_ids:
-                    _start_stack(group, endpoint, run_id, args.agent, args.workers)
+                    _start_stack(
+                        group, endpoint, run_id, args.agent, args.workers, args.config
+                    )
             for run_id in run_ids:
-                bus = ZenohBus(
-                    ZenohSettings(mode="peer", connect=[endpoint]), run=run_id
-                )
+                bus = ZenohBus(_session(endpoint, args.config), run=run_id)
                 buses.append(bus)
                 watches.append(RunWatch(bus))
             _drive_all(ev, todo, buses, watches, endpoint, cancel, started)

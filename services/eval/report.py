@@ -143,18 +143,6 @@ def write_results(
 # The tables
 # --------------------------------------------------------------------------------------
 
-_KIND_SHORT = {
-    "collisions_pedestrian": "ped. collisions",
-    "collisions_vehicle": "veh. collisions",
-    "collisions_layout": "static collisions",
-    "red_light": "red lights",
-    "stop_infraction": "stop signs",
-    "outside_route_lanes": "off-lane",
-    "route_dev": "deviations",
-    "route_timeout": "timeouts",
-    "vehicle_blocked": "blocked",
-}
-
 
 def _driven_km(record: dict[str, Any]) -> float:
     return (
@@ -217,17 +205,26 @@ def table_one(records: list[dict[str, Any]], total: int) -> str:
         f"{f'{blocked} ({per_km(blocked)})':>15} "
         f"{(f'{total_rate:.2f}/km' if total_rate is not None else '-'):>13}"
     )
-    kinds = ", ".join(
-        f"{_KIND_SHORT[str(k)]} {counts[str(k)] / km if km > 0 else 0.0:.2f}"
-        for k in InfractionKind
-    )
+
+    def rate(kind: str) -> str:
+        return f"{counts[kind] / km if km > 0 else 0.0:.2f}"
+
     return "\n".join(
         [
             head,
             row,
-            f"per km over {km:.2f} km driven: {kinds}",
-            "DS driving score, RC route completion [%], IP infraction penalty "
-            "(Leaderboard 1.0, means over routes); infractions: penalised events "
+            f"infractions per km over {km:.2f} km driven:",
+            f"  collisions with pedestrians {rate('collisions_pedestrian')}, "
+            f"vehicles {rate('collisions_vehicle')}, "
+            f"static objects {rate('collisions_layout')} | "
+            f"red lights {rate('red_light')} | stop signs {rate('stop_infraction')}",
+            f"  off-lane {rate('outside_route_lanes')} | "
+            f"route deviations {rate('route_dev')} | "
+            f"route timeouts {rate('route_timeout')} | "
+            f"agent blocked {rate('vehicle_blocked')}",
+            "DS driving score, RC route completion [%], IP infraction penalty: "
+            "Leaderboard 1.0 means over the routes;",
+            "infractions: penalised events (collisions, lights, signs, off-lane) "
             "per driven km",
         ]
     )

@@ -274,8 +274,10 @@ def test_the_table_has_the_paper_table_one_columns_and_rates_per_km() -> None:
     assert glob.split()[3:6] == ["40.00", "50.00", "0.650"]
     assert "1 (0.25/km)" in glob  # timeouts and blocked over 4 km driven
     assert "0.50/km" in glob  # vehicle collision + red light over 4 km
-    rates = next(line for line in lines if line.startswith("per km"))
-    assert "4.00 km driven" in rates and "veh. collisions 0.25" in rates
+    at = next(i for i, line in enumerate(lines) if line.startswith("infractions per"))
+    assert "4.00 km driven" in lines[at]
+    assert "vehicles 0.25" in lines[at + 1] and "red lights 0.25" in lines[at + 1]
+    assert "route timeouts 0.25 | agent blocked 0.25" in lines[at + 2]
     assert table_one(records, 3).count("GLOBAL (3/3 routes)") == 1
 
 
