@@ -311,6 +311,8 @@ class Server(Generic[M, R]):
             max_workers=workers, thread_name_prefix=f"serve-{topic.name}"
         )
         self._inflight = 0
+        self._sending = 0
+        """Queries answered whose answer is still on its way out."""
         self._lock = threading.Lock()
         self._closed = False
         self.answered = 0
@@ -371,12 +373,31 @@ class Server(Generic[M, R]):
             query.finish()
 
     def _handle(self, query: RawQuery) -> None:
+        """Answer one admitted query.
+
+        Its slot is given back before the answer leaves, so a caller that
+        asks again the moment it has its answer (one query in flight per
+        worker, as the arbiter's client keeps them) finds the slot free
+        instead of an ``overloaded`` refusal; :meth:`close` still waits
+        until the answer is out.
+        """
+        released = False
+
+        def release() -> None:
+            nonlocal released
+            if not released:
+                released = True
+                with self._lock:
+                    self._inflight -= 1
+                    self._sending += 1
+
         try:
             try:
                 request = decode(query.payload or b"", self._request_model)
             except DecodeError as exc:
                 self._counters.inc(f"bad_request/{self.key}")
                 _log.warning("bad request", key=self.key, reason=exc.reason)
+                release()
                 self._fail(query, FailureKind.BAD_REQUEST, exc.reason)
                 return
             try:
@@ -390,18 +411,21 @@ class Server(Generic[M, R]):
             except Exception as exc:
                 self._counters.inc(f"handler_error/{self.key}")
                 _log.exception("query handler raised", key=self.key)
+                release()
                 self._fail(
                     query, FailureKind.HANDLER_ERROR, f"{type(exc).__name__}: {exc}"
                 )
                 return
+            release()
             try:
                 query.reply(payload)
                 self.answered += 1
             finally:
                 query.finish()
         finally:
+            release()
             with self._lock:
-                self._inflight -= 1
+                self._sending -= 1
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Refuse new queries and wait (bounded) for the admitted ones."""
@@ -417,7 +441,7 @@ class Server(Generic[M, R]):
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._lock:
-                if self._inflight == 0:
+                if self._inflight == 0 and self._sending == 0:
                     return
             time.sleep(0.01)
         _log.warning("server closed with handlers still running", key=self.key)

@@ -2,14 +2,26 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from types import SimpleNamespace
 
 import pytest
 
-from schemas import ControlCommand, SimEvent
+from schemas import (
+    AdminOp,
+    AdminReply,
+    AdminRequest,
+    ControlCommand,
+    SimEvent,
+    SimState,
+    SimStatus,
+    encode,
+)
 from schemas.sim import EventKind
-from schemas.topics import CONTROL, EVENTS
+from schemas.topics import ADMIN, CONTROL, EVENTS
 from services.common import log
+from services.common.bus import Counters, Server
 from services.common.fake_bus import FakeBus, FakeNetwork
 from services.common.log import RateLimiter
 
@@ -76,3 +88,53 @@ def test_bad_worker_count_is_refused() -> None:
 
     with pytest.raises(ValueError):
         FakeBus().serve(ADMIN, lambda r: r, workers=0)
+
+
+class _Query:
+    """A raw query that runs ``on_finish`` as its final message leaves."""
+
+    def __init__(self, on_finish=None) -> None:
+        self.payload = encode(AdminRequest(op=AdminOp.STATUS))
+        self.replies: list[bytes] = []
+        self.errors: list[bytes] = []
+        self.finished = threading.Event()
+        self._on_finish = on_finish
+
+    def reply(self, payload: bytes) -> None:
+        self.replies.append(payload)
+
+    def reply_err(self, payload: bytes) -> None:
+        self.errors.append(payload)
+
+    def finish(self) -> None:
+        if self._on_finish is not None:
+            self._on_finish()
+        self.finished.set()
+
+
+def test_a_query_sent_as_the_answer_leaves_is_admitted() -> None:
+    """A caller keeping one query in flight per worker asks again the moment
+    its answer arrives: the single slot must be free by then, not refused."""
+    counters = Counters()
+    server = Server(
+        ADMIN,
+        ADMIN.key(),
+        lambda r: AdminReply(ok=True, status=SimStatus(state=SimState.IDLE)),
+        counters,
+        workers=1,
+        backlog=0,
+    )
+    second = _Query()
+
+    def ask_again() -> None:
+        server.feed(second)
+        time.sleep(0.2)  # a refusal would be sent within this
+
+    first = _Query(on_finish=ask_again)
+    server.feed(first)
+    try:
+        assert first.finished.wait(5.0) and second.finished.wait(5.0)
+        assert second.errors == [] and len(second.replies) == 1
+        assert counters.get(f"overloaded/{ADMIN.key()}") == 0
+    finally:
+        server.close()
