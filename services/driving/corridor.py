@@ -15,7 +15,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SAMPLE_Q_M", "Footprints", "PathHits", "footprints", "path_hits"]
+__all__ = [
+    "SAMPLE_Q_M",
+    "Footprints",
+    "PathHits",
+    "footprints",
+    "near_pairs",
+    "path_hits",
+]
 
 SAMPLE_Q_M = np.array(
     [
@@ -42,6 +49,11 @@ SAMPLE_Q_M = np.array(
     ]
 )
 """Distances ahead of a vehicle's centre where its path is sampled [m]."""
+
+DENSE_PAIRS = 8192
+"""Up to this many driver x circle pairs, testing them all is the quicker way."""
+_NEIGHBOUR_DX = np.array([[-1, -1, -1, 0, 0, 0, 1, 1, 1]])
+_NEIGHBOUR_DY = np.array([[-1, 0, 1, -1, 0, 1, -1, 0, 1]])
 
 PREDICTION_TOLERANCE_S = 0.8
 """How close in time a predicted footprint and a driver's arrival must be."""
@@ -113,6 +125,55 @@ class PathHits:
     """Blocker's speed along the path at the hit (0 when clear)."""
 
 
+def near_pairs(
+    origin: np.ndarray, centres: np.ndarray, reach: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every (driver, circle) index pair whose circle centre may lie within
+    the driver's ``reach``, ordered by driver, then circle.
+
+    Few pairs are all tested; otherwise circles are binned into square
+    cells as wide as the longest reach, so a driver only meets the circles
+    of its own and the eight neighbouring cells: the cost grows with the
+    pairs found, not with drivers x circles (which made the world tick grow
+    with the square of the traffic). The pairs may include some beyond
+    reach; callers test the distance.
+    """
+    empty = np.zeros(0, dtype=np.int64)
+    if len(origin) * len(centres) <= DENSE_PAIRS:
+        dx = centres[None, :, 0] - origin[:, None, 0]
+        dy = centres[None, :, 1] - origin[:, None, 1]
+        pi, ci = np.nonzero(dx * dx + dy * dy < (reach * reach)[:, None])
+        return pi, ci
+    # a position that is not finite is near nothing
+    drivers = np.flatnonzero(np.isfinite(origin).all(axis=1))
+    circles = np.flatnonzero(np.isfinite(centres).all(axis=1))
+    if len(drivers) == 0 or len(circles) == 0:
+        return empty, empty
+    at_d, at_c = origin[drivers], centres[circles]
+    cell = max(float(np.max(reach[np.isfinite(reach)], initial=1.0)), 1.0)
+    low = np.minimum(at_d.min(axis=0), at_c.min(axis=0)) - cell
+    circle_cell = ((at_c - low) // cell).astype(np.int64)
+    driver_cell = ((at_d - low) // cell).astype(np.int64)
+    rows = int(max(circle_cell[:, 1].max(), driver_cell[:, 1].max())) + 2
+    circle_key = circle_cell[:, 0] * rows + circle_cell[:, 1]
+    by_key = circles[np.argsort(circle_key, kind="stable")]
+    sorted_key = np.sort(circle_key, kind="stable")
+    # the 3 x 3 cells around each driver, as ranges of the sorted circles
+    key = (driver_cell[:, 0:1] + _NEIGHBOUR_DX) * rows + (
+        driver_cell[:, 1:2] + _NEIGHBOUR_DY
+    )
+    lo = np.searchsorted(sorted_key, key.ravel(), side="left")
+    count = np.searchsorted(sorted_key, key.ravel(), side="right") - lo
+    total = int(count.sum())
+    if total == 0:
+        return empty, empty
+    start = np.cumsum(count) - count
+    pi = np.repeat(np.repeat(drivers, 9), count)
+    ci = by_key[np.arange(total) - np.repeat(start - lo, count)]
+    order = np.lexsort((ci, pi))
+    return pi[order], ci[order]
+
+
 def path_hits(
     origin: np.ndarray,
     heading: np.ndarray,
@@ -145,19 +206,16 @@ def path_hits(
         reach = np.minimum(12.0 + 3.2 * speed, look)
     else:
         reach = np.full(n, look)
-    rel = feet.centres[None, :, :] - origin[:, None, :]
-    dist2 = rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1]
-    fwd = (
-        rel[..., 0] * np.cos(heading)[:, None] + rel[..., 1] * np.sin(heading)[:, None]
-    )
-    cand = (
-        (dist2 < (reach * reach)[:, None])
-        & (fwd > -3.0)
-        & (feet.owner[None, :] != self_ids[:, None])
+    pi, ci = near_pairs(origin, feet.centres, reach)
+    rel = feet.centres[ci] - origin[pi]
+    dist2 = rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]
+    fwd = rel[:, 0] * np.cos(heading)[pi] + rel[:, 1] * np.sin(heading)[pi]
+    keep = (
+        (dist2 < (reach * reach)[pi]) & (fwd > -3.0) & (feet.owner[ci] != self_ids[pi])
     )
     if ignore is not None:
-        cand &= ~ignore
-    pi, ci = np.nonzero(cand)
+        keep &= ~ignore[pi, ci]
+    pi, ci = pi[keep], ci[keep]
     if len(pi) == 0:
         return PathHits(q_hit, owner, speed_along)
     diff = samples[pi] - feet.centres[ci][:, None, :]  # (P, K, 2)
