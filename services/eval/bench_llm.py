@@ -188,8 +188,9 @@ def saturate(
     """Keep one query in flight per worker of ``workers`` for ``duration_s``.
 
     Queries go through the arbiter's client on ``bus``; each answered one
-    is replaced at once. Answers count when they arrive within the window;
-    the queries still in flight when it closes are waited for, not counted.
+    is replaced at once. Answers count when they arrive within the window,
+    and the rate is taken up to the last of them; the queries still in
+    flight when it closes are waited for, not counted.
     """
     from services.slow_llm.prompt import exemplar_query
 
@@ -211,6 +212,7 @@ def saturate(
 
         started = time.monotonic()
         end = started + duration_s
+        last = started
         inflight = [submit() for _ in workers]
         answered = failed = 0
         latency: list[float] = []
@@ -223,6 +225,7 @@ def saturate(
                     if c.reply is not None and c.reply.valid:
                         answered += 1
                         latency.append(c.latency_s)
+                        last = max(last, c.finished_at)
                     else:
                         failed += 1
                 inflight[k] = submit() if now < end else None
@@ -231,14 +234,15 @@ def saturate(
             if now > end + 15.0:
                 failed += sum(c is not None for c in inflight)
                 break
-            time.sleep(0.001)
+            time.sleep(0.002)
     finally:
         client.close()
+    # up to the last answer counted: a window cut mid-answer does not bias the rate
     return LlmSample(
         workers=len(workers),
         answered=answered,
         failed=failed,
-        elapsed_s=duration_s,
+        elapsed_s=last - started,
         latency_s=latency,
     )
 
