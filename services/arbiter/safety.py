@@ -44,7 +44,12 @@ from services.arbiter.config import FastSafetyConfig
 from services.arbiter.occupancy import Detections, EgoPath, Hit, occupancy
 from services.arbiter.tracking import Actuation, LateralTracker, SpeedTracker, actuate
 from services.driving.control import stopping_distance_m
-from services.driving.kinematics import EGO_LENGTH_M, EGO_WIDTH_M, idm_accel
+from services.driving.kinematics import (
+    EGO_LENGTH_M,
+    EGO_WIDTH_M,
+    IDMParams,
+    idm_accel,
+)
 
 __all__ = [
     "Constraint",
@@ -293,10 +298,9 @@ def idm_follow(scene: Scene) -> Constraint | None:
             np.array([max(scene.plan_speed_mps, v, 1.0)]),
             np.array([max(gap, 0.0)]),
             np.array([v - lead_v]),
-            cfg.comfort_accel_mps2,
-            cfg.comfort_decel_mps2,
-            cfg.idm_headway_s,
-            jam,
+            IDMParams(
+                cfg.comfort_accel_mps2, cfg.comfort_decel_mps2, cfg.idm_headway_s, jam
+            ),
         )[0]
     )
     if v < 0.3 and gap < jam + STANDSTILL_SLACK_M:
