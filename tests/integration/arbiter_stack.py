@@ -49,8 +49,8 @@ PERCEPTION_RANGE_M = 35.0
 class _StayingExpert(Expert):
     """The expert, except that it waits behind a standing obstacle."""
 
-    def _plan_pass(self, *args: object, **kwargs: object) -> None:
-        return None
+    def _plan_pass(self, *args: object, **kwargs: object) -> str:
+        return "a planner trained without edge cases does not pass"
 
 
 class TruthPlanner:
@@ -91,7 +91,7 @@ class TruthPlanner:
             s += speed * 0.05
             if k % 10 == 0:
                 marks.append(s)
-        pts, _, _ = expert._path_points(np.array(marks))
+        pts, _ = expert._offset_points(expert.path_s[expert.idx] + np.array(marks))
         wp = to_local(pts, ego.x_m, ego.y_m, ego.yaw_rad).astype(np.float32)
         states = np.asarray(truth.actor_states, dtype=np.float64)
         local = to_local(states[:, :2], ego.x_m, ego.y_m, ego.yaw_rad)
