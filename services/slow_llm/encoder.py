@@ -255,7 +255,10 @@ class Scene:
     """Everything the scene text says, as values."""
 
     in_junction: bool
-    junction_ahead: Distance | None
+    junction_ahead_m: float | None
+    """Map distance to the next junction's entry, floored to 5 m (None: none
+    within the map look-ahead, or inside one). From the map, not perception,
+    so it is not cut at the perception range."""
     junction_rule: JunctionRule
     lane_index: int
     lane_count: int
@@ -276,7 +279,11 @@ class Scene:
     """Length of the obstruction that holds the ego (rounded to 5 m; 0 when
     nothing static holds it)."""
     queue_ahead: int = 0
-    """Vehicles standing in the ego's lane in front of the one that holds it."""
+    """Vehicles standing in the ego's lane in front of the vehicle that holds
+    it (0 when a static object holds it: vehicles standing just beyond a
+    cone or a warning triangle belong to the obstruction)."""
+    vehicles_in_obstruction: int = 0
+    """Standing vehicles that are part of a static obstruction."""
     offered: tuple[Decision, ...] = ()
 
     @property
@@ -440,14 +447,18 @@ def describe(query: SceneQuery) -> Scene:
     ]
     gaps = {p.label: g for p, (g, _) in zip(participants, kept, strict=True)}
     blockage, queue = _blockage(participants, gaps, objects)
-    junction_ahead = (
-        Distance.of(road.distance_to_junction_m)
+    holder = next((p for p in participants if p.holder), None)
+    in_obstruction = 0
+    if holder is not None and holder.kind is ActorKind.STATIC:
+        queue, in_obstruction = 0, queue
+    junction_ahead_m = (
+        math.floor(road.distance_to_junction_m / 5.0) * 5.0
         if road.distance_to_junction_m is not None and not road.in_junction
         else None
     )
     return Scene(
         in_junction=road.in_junction,
-        junction_ahead=junction_ahead,
+        junction_ahead_m=junction_ahead_m,
         junction_rule=query.junction_rule,
         lane_index=query.lane_index,
         lane_count=query.lane_count,
@@ -465,6 +476,7 @@ def describe(query: SceneQuery) -> Scene:
         participants=participants,
         blockage_length_m=blockage,
         queue_ahead=queue,
+        vehicles_in_obstruction=in_obstruction,
         offered=tuple(query.offered),
     )
 
@@ -651,9 +663,11 @@ def render(scene: Scene) -> str:
     lines = ["Road (from the map):"]
     if scene.in_junction:
         lines.append("- You are inside a junction.")
-    elif scene.junction_ahead is not None:
-        where = scene.junction_ahead.text
-        lines.append(f"- You are on a road; the next junction is {where} ahead.")
+    elif scene.junction_ahead_m is not None:
+        lines.append(
+            "- You are on a road; the next junction is about "
+            f"{scene.junction_ahead_m:g} m ahead."
+        )
     else:
         lines.append("- You are on a road; no junction ahead within sight.")
     if scene.junction_rule in _RULE:
@@ -710,6 +724,11 @@ def render(scene: Scene) -> str:
             text += (
                 f" {scene.queue_ahead} more vehicle(s) stand in your lane "
                 "in front of it."
+            )
+        if scene.vehicles_in_obstruction:
+            text += (
+                f" {scene.vehicles_in_obstruction} standing vehicle(s) just beyond "
+                "it are part of the same obstruction."
             )
         lines.append(text)
     return "\n".join(lines)

@@ -109,7 +109,7 @@ def _clear(
 
 def _junction_in_the_way(scene: Scene, zone_m: float) -> bool:
     return scene.in_junction or (
-        scene.junction_ahead is not None and scene.junction_ahead.low_m < zone_m
+        scene.junction_ahead_m is not None and scene.junction_ahead_m < zone_m
     )
 
 
@@ -141,9 +141,15 @@ class _Reasoner:
                     f"{s.queue_ahead} more vehicle(s) queue in front of it: a queue."
                 )
             elif h.still and h.kind in (ActorKind.VEHICLE, ActorKind.STATIC):
+                beyond = (
+                    f", with {s.vehicles_in_obstruction} standing vehicle(s) "
+                    "just beyond it"
+                    if s.vehicles_in_obstruction
+                    else ""
+                )
                 parts.append(
                     f"It looks like a stationary obstruction about "
-                    f"{s.blockage_length_m:g} m long."
+                    f"{s.blockage_length_m:g} m long{beyond}."
                 )
         else:
             where = "off the road" if h.lane is None else "outside my path"

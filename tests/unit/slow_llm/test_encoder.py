@@ -38,9 +38,7 @@ from tests.unit.slow_llm.scenes import (
 def test_lane_versus_junction() -> None:
     on_road = encode_scene(query([BROKEN_DOWN], junction_m=30.0))
     inside = encode_scene(query([BROKEN_DOWN], in_junction=True))
-    assert (
-        "You are on a road; the next junction is mid-range (20-40 m) ahead." in on_road
-    )
+    assert "You are on a road; the next junction is about 30 m ahead." in on_road
     assert "inside a junction" not in on_road
     assert "- You are inside a junction." in inside
     far = encode_scene(query([BROKEN_DOWN]))

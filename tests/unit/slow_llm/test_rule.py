@@ -19,6 +19,7 @@ from tests.unit.slow_llm.scenes import (
     ONCOMING_NEAR,
     ONCOMING_PASSED,
     SAME_LEFT,
+    cone,
     construction_zone,
     obj,
     pedestrian,
@@ -194,6 +195,27 @@ def test_a_queue_is_not_overtaken() -> None:
     decision, answer = decide(query(queue))
     assert decision is Decision.HOLD
     assert "queue" in answer["perception"]
+
+
+def test_a_broken_down_car_behind_its_warning_triangle_is_overtaken() -> None:
+    """The triangle holds the car; the standing car just beyond it is part of
+    the same obstruction, not the head of a queue."""
+    q = query([cone(9.0, 0.0), obj(18.0, 0.0)])
+    decision, answer = decide(q)
+    assert decision is Decision.OVERTAKE_LEFT
+    assert "queue" not in answer["perception"]
+    assert "1 standing vehicle(s) just beyond it" in answer["perception"]
+
+
+def test_a_queue_behind_a_car_is_still_a_queue_with_a_cone_in_front() -> None:
+    queue = [obj(7.0, 0.0), obj(14.5, 0.0), cone(19.5, 0.0)]
+    assert decide(query(queue))[0] is Decision.HOLD
+
+
+def test_a_junction_far_beyond_the_pass_does_not_veto_it() -> None:
+    assert decide(query([BROKEN_DOWN], junction_m=90.0))[0] is Decision.OVERTAKE_LEFT
+    # the pass (the car, its length and the return margin) ends beyond 15 m
+    assert decide(query([BROKEN_DOWN], junction_m=15.0))[0] is Decision.HOLD
 
 
 def test_a_red_light_is_waited_for() -> None:
