@@ -58,6 +58,7 @@ from schemas.topics import (
     SENSORS,
 )
 from services.arbiter.config import ArbiterConfig
+from services.arbiter.memory import DetectionMemory
 from services.arbiter.modes import (
     Answer,
     Effect,
@@ -92,6 +93,9 @@ FUTURE_PLAN_S = 0.5
 """A plan this far ahead of the newest frame belongs to another run."""
 
 _COL = {name: i for i, name in enumerate(OBJECT_COLUMNS)}
+STANDING_MPS = 0.5
+"""Below this steady speed the obstacle that holds the car counts as standing
+(an overtake across a solid line is offered only then)."""
 BRAKE = Actuation(steer=0.0, throttle=0.0, brake=1.0)
 
 
@@ -124,7 +128,8 @@ class _Route:
     map_pending: PendingReply[MapData] | None = None
     status_pending: PendingReply[AdminReply] | None = None
     time_mode: TimeMode = TimeMode.LOCKSTEP
-    holder_speeds: list[float] = field(default_factory=list)
+    memory: DetectionMemory = field(default_factory=DetectionMemory)
+    """Detections while held, for steadier questions to the slow system."""
 
 
 class ArbiterService:
@@ -216,8 +221,8 @@ class ArbiterService:
         age = MAX_AGE_S if plan is None else max(t - plan.sim_time_s, 0.0)
         fast = self.fast.step(plan, frame.speed_mps, t) if plan is not None else None
         held = self.handoff.mode is Mode.PROTECTIVE_STOP
-        if held and fast is not None and fast.holder_row >= 0:
-            route.holder_speeds.append(fast.holder_speed_mps)
+        if held and plan is not None:
+            route.memory.observe(t, np.asarray(plan.objects), pose)
         answer = self._answer_due(frame, fast)
         inputs = HandoffInputs(
             sim_time_s=t,
@@ -244,7 +249,7 @@ class ArbiterService:
                 reason=transition.reason,
             )
             if transition.mode in (Mode.E2E, Mode.SAFE_STOP):
-                route.holder_speeds.clear()
+                route.memory.clear()
         self.slow_status, self.slow_reason = None, ""
         self._carry_out(transition.effect, frame, plan, fast, pose, answer)
         actuation, rule, target = self._command(frame, plan, fast, pose)
@@ -503,13 +508,17 @@ class ArbiterService:
     ) -> None:
         assert self.client is not None and plan is not None
         holder_row = fast.holder_row if fast is not None else -1
-        speeds = route.holder_speeds
-        holder_static = len(speeds) >= 10 and max(speeds) < 0.5
+        objects = route.memory.steady(frame.sim_time_s, np.asarray(plan.objects), pose)
+        holder_static = (
+            route.memory.span_s >= route.memory.cfg.min_span_s
+            and 0 <= holder_row < len(objects)
+            and float(objects[holder_row, _COL["speed_mps"]]) < STANDING_MPS
+        )
         segment, fraction = self._route_at
         query = build_query(
             request_id=f"{self.bus.run}-{frame.route_id}-{frame.tick}",
             run=self.bus.run,
-            plan=plan,
+            plan=plan.model_copy(update={"objects": objects}),
             frame=frame,
             town=route.town,
             pose=pose,

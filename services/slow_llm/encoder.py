@@ -67,6 +67,8 @@ OPEN_SIDE_M = 1.0
 """A participant leaves a side of the ego's lane open when at least this
 much of the lane is free there [m]."""
 CHAIN_GAP_M = 10.0
+FRONT_MARGIN_M = 0.3
+"""Side margin of the ego's own corridor (``Participant.in_front``)."""
 """Stationary objects in the ego lane closer than this to each other form
 one obstruction (a row of cones, a barrier and its cones) [m]."""
 
@@ -235,6 +237,9 @@ class Participant:
     """Only for approaching participants."""
     towards_lane: bool
     """Off the ego's lane and moving sideways towards it."""
+    in_front: bool
+    """Ahead and overlapping the ego car's own width (plus a margin), wherever
+    the car stands in its lane: what driving straight on would meet."""
     uncertain: bool
     holder: bool
 
@@ -425,6 +430,7 @@ def _perceive(
         motion=motion,
         closing=closing,
         towards_lane=not in_lane and speed >= STILL_MPS and (-vy * d) > 0.3,
+        in_front=x > 0.0 and abs(y) - half_lat < EGO_WIDTH_M / 2 + FRONT_MARGIN_M,
         uncertain=score < UNCERTAIN_SCORE,
         holder=holder,
     )
@@ -616,6 +622,8 @@ def _participant_line(
         parts.append(f"heading {p.heading.value}, {p.speed.text}, {motion}")
     if p.towards_lane:
         parts.append("moving towards your lane")
+    if p.in_front and not p.in_path:
+        parts.append("straight in front of your car as it stands")
     if p.uncertain:
         parts.append("uncertain detection")
     line = "- " + "; ".join(parts) + "."
@@ -638,6 +646,7 @@ def _alike(a: Participant, b: Participant) -> bool:
         and (a.room_left, a.room_right, a.free_left_m, a.free_right_m)
         == (b.room_left, b.room_right, b.free_left_m, b.free_right_m)
         and a.uncertain == b.uncertain
+        and a.in_front == b.in_front
     )
 
 

@@ -45,6 +45,11 @@ MODEL_NAME = "rule-based stand-in (not a language model)"
 """What replies and logs call this backend: it is not a language model."""
 
 RETURN_MARGIN_M = 10.0
+HEAD_ON_S = 10.0
+"""A participant coming towards me in my lane sooner than this rules out
+driving on (PROCEED, CREEP)."""
+PROCEED_CLEAR_M = 20.0
+"""Straight in front of my car nearer than this rules out PROCEED."""
 """Room a pass needs beyond the obstruction to return to the lane [m]."""
 PASS_SPEED_MPS = 4.0
 """Average speed of a pass under the slow controller's 5 m/s cap."""
@@ -204,8 +209,6 @@ class _Reasoner:
             return "it is a queue: passing one car only puts me beside the next"
         if s.red_light:
             return "the light ahead is red: the car ahead is waiting, not stuck"
-        if h.uncertain:
-            return f"{h.label} is an uncertain detection"
         return None
 
     def _pass_plan(self) -> tuple[float, float] | _Check:
@@ -239,10 +242,31 @@ class _Reasoner:
     def _check_stop(self) -> _Check:
         return _Check(True, "safe, but it only adds waiting")
 
+    def _met_ahead(self, within_m: float) -> Participant | None:
+        """What driving on from here would meet: a participant coming towards
+        me head-on, or one straight in front of my car as it stands (which
+        the lane view misses when I stand off my lane's centre)."""
+        for p in self.scene.participants:
+            if not p.ahead:
+                continue
+            head_on = (
+                p.motion is Motion.APPROACHING
+                and p.closing is not None
+                and p.closing.low_s < HEAD_ON_S
+                and (p.lane == 0 or p.in_front)
+            )
+            receding = p.motion is Motion.RECEDING and p.speed is not Speed.STILL
+            if head_on or (p.in_front and p.distance.low_m < within_m and not receding):
+                return p
+        return None
+
     def _check_proceed(self) -> _Check:
         s = self.scene
         if s.red_light:
             return _Check(False, "the light ahead is red")
+        met = self._met_ahead(PROCEED_CLEAR_M)
+        if met is not None:
+            return _Check(False, f"{_who(met)} is in front of me; driving on meets it")
         blockers = [p for p in self.path_ahead if p.distance.low_m < 30.0]
         blockers = [
             p
@@ -275,6 +299,9 @@ class _Reasoner:
         close = [p for p in self.path_ahead if p.distance is Distance.VERY_CLOSE]
         if close:
             return _Check(False, f"{_who(close[0])} is very close ahead in my path")
+        met = self._met_ahead(Distance.CLOSE.low_m)
+        if met is not None:
+            return _Check(False, f"{_who(met)} is in front of me; creeping meets it")
         walkers = [
             p
             for p in self.scene.participants

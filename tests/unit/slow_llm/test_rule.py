@@ -10,7 +10,7 @@ import pytest
 from schemas.common import ActorKind
 from schemas.llm import Decision
 from services.slow_llm.answer import parse_answer, validate
-from services.slow_llm.encoder import describe
+from services.slow_llm.encoder import describe, encode_scene
 from services.slow_llm.rule import reason
 from tests.unit.slow_llm.scenes import (
     BROKEN_DOWN,
@@ -216,6 +216,31 @@ def test_a_junction_far_beyond_the_pass_does_not_veto_it() -> None:
     assert decide(query([BROKEN_DOWN], junction_m=90.0))[0] is Decision.OVERTAKE_LEFT
     # the pass (the car, its length and the return margin) ends beyond 15 m
     assert decide(query([BROKEN_DOWN], junction_m=15.0))[0] is Decision.HOLD
+
+
+def test_a_car_coming_head_on_at_a_car_standing_off_its_lane_is_not_driven_into() -> (
+    None
+):
+    """The ego stands 2.7 m left of its lane centre (half in the oncoming
+    lane); a car comes towards it there. The lane view leaves room on the
+    right, but driving on from where the car stands meets the other car."""
+    head_on = obj(9.4, 0.32, yaw=math.pi - 0.27, speed=2.6)
+    q = query([head_on], lateral_offset_m=2.67)
+    assert not describe(q).participants[0].in_path  # the lane view: room on the right
+    decision, answer = decide(q)
+    assert decision not in (Decision.PROCEED, Decision.CREEP)
+    assert not feasible(answer, Decision.PROCEED)
+    assert not feasible(answer, Decision.CREEP)
+    assert "straight in front of your car as it stands" in encode_scene(q)
+
+
+def test_an_uncertain_standing_obstruction_is_still_passed() -> None:
+    """Passing round a box that may not be there is as safe as round one that
+    is; only driving on through it would need it to be a false alarm."""
+    q = query([obj(9.0, 0.0, score=0.5)])
+    decision, answer = decide(q)
+    assert decision is Decision.OVERTAKE_LEFT
+    assert not feasible(answer, Decision.PROCEED)
 
 
 def test_a_red_light_is_waited_for() -> None:
