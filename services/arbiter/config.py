@@ -97,6 +97,16 @@ class FastSafetyConfig(ServiceConfig):
     stop_line_jam_m: float = Field(
         default=0.8, ge=0.0, description="front bumper to stop line when stopped"
     )
+    red_light_jam_m: float = Field(
+        default=2.5,
+        ge=0.0,
+        description=(
+            "front bumper to stop line when stopped at a red light: lamps stand "
+            "beside the line and show their colour within 60 degrees of the way "
+            "they face, so a car at the line itself no longer sees its own light "
+            "turn green"
+        ),
+    )
     line_decel_mps2: float = Field(
         default=2.5, gt=0.0, description="deceleration of a stop at a line"
     )

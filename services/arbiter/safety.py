@@ -247,7 +247,7 @@ def red_light(scene: Scene) -> Constraint | None:
         )
     if v > 1.0 and line < stopping_distance_m(v, cfg.too_late_decel_mps2):
         return None  # too late to stop before the line: cross it
-    return Constraint(Rule.RED_LIGHT, _line_accel(v, line, cfg.stop_line_jam_m, cfg))
+    return Constraint(Rule.RED_LIGHT, _line_accel(v, line, cfg.red_light_jam_m, cfg))
 
 
 def stop_sign(scene: Scene, memory: StopSignMemory) -> Constraint | None:

@@ -116,7 +116,8 @@ def test_stops_at_a_red_light_at_its_stop_line_then_goes_on_green() -> None:
     road2 = StraightRoad(ego=Ego(v=10.0), plan_speed_mps=10.0)
     drive(road2, 19.0, red_until(20.0, line))
     assert road2.ego.v < 0.05
-    assert 0.0 < line - road2.ego.front_x < 2.0  # just before the line
+    # before the line, far enough back that the lamp beside it stays in view
+    assert 1.5 < line - road2.ego.front_x < 3.5
     assert road.ego.front_x > line + 5.0  # went on when it turned green
 
 
