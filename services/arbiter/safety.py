@@ -22,7 +22,9 @@ earlier rule is the one reported:
    (services.driving.kinematics.idm_accel), keeping ``idm_jam_m`` to a
    leader and ``static_jam_m`` (room to steer round) to a standing object.
 6. ``plan_speed`` / ``plan_stop`` — a PID on the plan's own speed (from the
-   spacing of its first waypoints): the IDM desired speed.
+   spacing of its first waypoints): the IDM desired speed. A plan that
+   stands with no light or sign to obey holds the car like an obstacle, so a
+   stalled planner reaches the slow system too.
 
 Lateral control is a PID on the bearing of a look-ahead point of the
 waypoints. There is no creeping when the car is stuck: getting unstuck is
@@ -152,7 +154,10 @@ class FastResult:
     holder_speed_mps: float
     obstacle_hold: bool
     """An object (not a light or sign) is what limits the car; when the car
-    stands, that object holds it (the handoff adds the standstill test)."""
+    stands, that object holds it (the handoff adds the standstill test).
+    Also true when the plan itself stands with no light or sign to obey (an
+    E2E planner that has stalled): then the first object on the path, at
+    any range, is the holder, or none (``holder_row`` -1)."""
     traffic_stop: bool
     """A red light or a stop sign is being obeyed."""
     constraints: tuple[Constraint, ...] = field(default=())
@@ -400,20 +405,19 @@ class FastController:
         )
         traffic = any(c.rule in TRAFFIC_RULES for c in constraints)
         holder_row, holder_gap, holder_speed = -1, None, 0.0
+        stalled = chosen.rule is Rule.PLAN_STOP and not traffic
         if scene.now is not None:
             gap = scene.now.distance_m - HALF_LENGTH_M
-            if gap < cfg.hold_gap_m:
+            # a plan that stands for no reason it gives is held by whatever
+            # stands first on its path, however far
+            if gap < cfg.hold_gap_m or stalled:
                 holder_row = int(scene.det.row[scene.now.detection])
                 holder_gap = max(gap, 0.0)
                 holder_speed = float(scene.det.speed[scene.now.detection])
         if chosen.rule is Rule.PREDICTED_COLLISION and holder_row < 0:
             holder_row = int(scene.det.row[chosen.detection])
             holder_speed = float(scene.det.speed[chosen.detection])
-        obstacle = (
-            not traffic
-            and chosen.rule in OBSTACLE_RULES
-            and (holder_row >= 0 or chosen.rule is not Rule.PLAN_STOP)
-        )
+        obstacle = not traffic and chosen.rule in OBSTACLE_RULES
         target = max(0.0, min(scene.plan_speed_mps, v + accel))
         return FastResult(
             actuation=actuate(accel, v, steer, full_brake=chosen.full_brake),
@@ -424,7 +428,7 @@ class FastController:
             holder_row=holder_row,
             holder_gap_m=holder_gap,
             holder_speed_mps=holder_speed,
-            obstacle_hold=obstacle and holder_row >= 0,
+            obstacle_hold=obstacle and (holder_row >= 0 or stalled),
             traffic_stop=traffic,
             constraints=tuple(constraints),
         )

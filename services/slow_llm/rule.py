@@ -48,6 +48,10 @@ RETURN_MARGIN_M = 10.0
 HEAD_ON_S = 10.0
 """A participant coming towards me in my lane sooner than this rules out
 driving on (PROCEED, CREEP)."""
+JUNCTION_NEAR_M = 10.0
+"""At or this close to a junction, traffic coming at me rules out PROCEED."""
+JUNCTION_CLOSING_S = 5.0
+"""... when it reaches me sooner than this."""
 PROCEED_CLEAR_M = 20.0
 """Straight in front of my car nearer than this rules out PROCEED."""
 """Room a pass needs beyond the obstruction to return to the lane [m]."""
@@ -267,6 +271,21 @@ class _Reasoner:
         met = self._met_ahead(PROCEED_CLEAR_M)
         if met is not None:
             return _Check(False, f"{_who(met)} is in front of me; driving on meets it")
+        if _junction_in_the_way(s, JUNCTION_NEAR_M):
+            coming = [
+                p
+                for p in s.participants
+                if p.kind is not ActorKind.STATIC
+                and p.motion is Motion.APPROACHING
+                and p.closing is not None
+                and p.closing.low_s < JUNCTION_CLOSING_S
+            ]
+            if coming:
+                return _Check(
+                    False,
+                    f"{_who(coming[0])} is coming into the junction and reaches me "
+                    f"in {coming[0].closing.text}",
+                )
         blockers = [p for p in self.path_ahead if p.distance.low_m < 30.0]
         blockers = [
             p

@@ -184,13 +184,30 @@ def test_pedestrians_get_a_wider_berth_than_props() -> None:
     assert results[-1].obstacle_hold
 
 
-def test_a_plan_that_stops_brakes_and_holds_without_an_obstacle_hold() -> None:
+def test_a_plan_that_stands_for_no_reason_it_gives_is_a_stalled_planner() -> None:
+    """No light, no sign, nothing on the path: the car brakes and holds, and
+    the stop counts as a protective stop (so the slow system is asked),
+    with no holder."""
     road = StraightRoad(ego=Ego(v=6.0), plan_speed_mps=0.0)
     results = drive(road, 6.0)
     assert road.ego.v < 0.05
     assert results[-1].rule is Rule.PLAN_STOP
-    assert not results[-1].obstacle_hold  # nothing holds it: no stop timer
+    assert results[-1].obstacle_hold and not results[-1].traffic_stop
+    assert results[-1].holder_row == -1
     assert results[-1].actuation.brake >= 0.6
+
+
+def test_a_stalled_plan_is_held_by_the_first_thing_on_its_path_however_far() -> None:
+    far = Body(32.0, 0.0, 0.0, 0.0)  # beyond the hold gap of a standing car
+    road = StraightRoad(ego=Ego(v=0.0), bodies=[far], plan_speed_mps=0.0)
+    results = drive(road, 1.0)
+    assert results[-1].obstacle_hold and results[-1].holder_row == 0
+
+
+def test_a_plan_standing_at_a_red_light_is_a_traffic_stop() -> None:
+    road = StraightRoad(ego=Ego(v=0.0), plan_speed_mps=0.0)
+    results = drive(road, 1.0, red_until(60.0, road.ego.front_x + 3.0))
+    assert results[-1].traffic_stop and not results[-1].obstacle_hold
 
 
 def test_garbage_rows_and_empty_waypoints_are_safe() -> None:

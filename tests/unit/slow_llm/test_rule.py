@@ -243,6 +243,16 @@ def test_an_uncertain_standing_obstruction_is_still_passed() -> None:
     assert not feasible(answer, Decision.PROCEED)
 
 
+def test_a_stalled_planner_at_a_junction_does_not_proceed_into_crossing_traffic() -> (
+    None
+):
+    crossing = obj(15.0, -20.0, yaw=math.pi / 2, speed=8.0)  # from the right
+    assert decide(query([crossing], holder=-1, junction_m=3.0))[0] is not (
+        Decision.PROCEED
+    )
+    assert decide(query([], holder=-1, junction_m=3.0))[0] is Decision.PROCEED
+
+
 def test_a_red_light_is_waited_for() -> None:
     assert decide(query([BROKEN_DOWN], red=0.9, signal=True))[0] is Decision.HOLD
 
