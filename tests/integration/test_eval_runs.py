@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -17,9 +18,9 @@ import pytest
 
 from schemas.arbiter import Mode
 from schemas.llm import Decision
-from schemas.sim import EventKind
-from schemas.topics import ARBITER_STATE, DECISIONS, EVENTS
-from services.common.bus import poll_until
+from schemas.sim import ControlCommand, EventKind
+from schemas.topics import ARBITER_STATE, CONTROL, DECISIONS, EVENTS
+from services.common.bus import Bus, Subscription, poll_until
 from services.eval.watch import RunWatch
 from tests.conftest import zenoh_peer
 from tests.unit.eval.test_watch import state
@@ -47,6 +48,41 @@ routes:
 REPETITIONS = 3
 
 
+def handshake(senders: list[Bus], watchers: list[Bus], timeout_s: float) -> None:
+    """Return once every sender's messages reach every watcher of its run.
+
+    Each watcher declares a probe subscription after its watch's own; a
+    session's declarations travel in order, so a probe that arrives from a
+    sender proves that the router (and any direct peer link) already knew
+    the watch's subscriptions when it did. The probe key (``sim/control``)
+    is one the watch does not follow: probes never touch what it records.
+    """
+    probes = [(bus, bus.subscribe(CONTROL)) for bus in watchers]
+    try:
+        for n, sender in enumerate(senders):
+            for bus, sub in probes:
+                if bus.run == sender.run:
+                    assert poll_until(
+                        partial(probe_arrived, sender, sub, f"probe-{n}"),
+                        timeout_s,
+                        interval_s=0.05,
+                    ), f"no probe of sender {n} (run {sender.run}) arrived"
+    finally:
+        for _, sub in probes:
+            sub.close()
+
+
+def probe_arrived(sender: Bus, sub: Subscription[ControlCommand], mark: str) -> bool:
+    """Send one probe marked ``mark``; whether one of them has come through."""
+    sender.publish(
+        CONTROL,
+        ControlCommand(
+            tick=0, sim_time_s=0.0, steer=0.0, throttle=0.0, brake=1.0, source=mark
+        ),
+    )
+    return any(message.source == mark for message in sub.drain())
+
+
 def test_parallel_runs_on_one_router_keep_their_messages_apart(
     router_endpoint: str,
 ) -> None:
@@ -60,12 +96,15 @@ def test_parallel_runs_on_one_router_keep_their_messages_apart(
     watch_buses = [zenoh_peer(router_endpoint, run) for run in ("pa", "pb", "pa")]
     try:
         watches = [RunWatch(bus) for bus in watch_buses]
-        for watch in watches:
-            watch.begin("viz-short")
         senders = [*buses.values(), twin]
         for bus in senders:
             for topic in (ARBITER_STATE, DECISIONS, EVENTS):
                 assert bus.publisher(topic).wait_for_subscribers(10.0)
+        # a match above is any subscriber; every watch, the second one of
+        # "pa" included, must be reachable before anything is published
+        handshake(senders, watch_buses, 10.0)
+        for watch in watches:
+            watch.begin("viz-short")
         for k, (run, mode) in enumerate(runs.items()):
             bus = buses[run]
             for tick in range(10, 40, 10):
@@ -79,12 +118,6 @@ def test_parallel_runs_on_one_router_keep_their_messages_apart(
             )
             for _ in range(k + 1):  # pa: one infraction, pb: two
                 bus.publish(EVENTS, make_event(EventKind.INFRACTION, 1.5))
-        twin.publish(
-            DECISIONS,
-            make_decision(30, 1.5).model_copy(
-                update={"request_id": "q-twin", "decision": Decision.NUDGE_LEFT}
-            ),
-        )
 
         def got(watch: RunWatch, calls: int, infractions: int) -> bool:
             watch.poll()
@@ -92,6 +125,16 @@ def test_parallel_runs_on_one_router_keep_their_messages_apart(
             return live.llm_calls >= calls and live.infractions >= infractions
 
         a, b, a_again = watches
+        # two sessions have no order between them: the twin speaks once
+        # "pa"'s own decision is in, so that the twin's is the newest one
+        assert poll_until(lambda: got(a, 1, 1), 10.0)
+        assert poll_until(lambda: got(a_again, 1, 1), 10.0)
+        twin.publish(
+            DECISIONS,
+            make_decision(30, 1.5).model_copy(
+                update={"request_id": "q-twin", "decision": Decision.NUDGE_LEFT}
+            ),
+        )
         assert poll_until(lambda: got(a, 2, 1), 10.0)
         assert poll_until(lambda: got(b, 1, 2), 10.0)
         assert poll_until(lambda: got(a_again, 2, 1), 10.0)
