@@ -256,6 +256,13 @@ class _Evaluation:
         self.maps: dict[TownKey, MapData] = {}
         self.towns: dict[TownKey, Any] = {}
         self.sensors = AGENT_SENSORS.get(args.agent, ())
+        # plots are drawn on their own thread, so that a simulation never
+        # waits for the pictures of its last route before it drives the next
+        self._plots: queue.Queue[tuple[RouteRun, dict, dict] | None] = queue.Queue()
+        self._plotter = threading.Thread(
+            target=self._plot_loop, name="eval-plots", daemon=True
+        )
+        self._plotter.start()
 
     def want_map(self, run: RouteRun) -> bool:
         with self.lock:
@@ -287,7 +294,18 @@ class _Evaluation:
             self.checkpoint()
             self.progress.finished(slot, slim, run.name, outcome.wall_s)
         if not self.args.no_plots:
-            self._plot(run, slim, traces)
+            self._plots.put((run, slim, traces))
+
+    def _plot_loop(self) -> None:
+        while (item := self._plots.get()) is not None:
+            self._plot(*item)
+
+    def close(self, timeout_s: float = 120.0) -> None:
+        """Draw what is queued (bounded), then stop the plot thread."""
+        self._plots.put(None)
+        self._plotter.join(timeout_s)
+        if self._plotter.is_alive():
+            _log.warning("plots still drawing; left unfinished", waited_s=timeout_s)
 
     def _town(self, run: RouteRun) -> Any | None:
         from services.driving.map_codec import town_from_map
@@ -584,6 +602,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     except RuntimeError as exc:
         progress.close()
+        ev.close()
         interrupts.restore()
         print(f"lead eval: {exc}", file=sys.stderr)
         return 1
@@ -592,6 +611,7 @@ def main(argv: list[str] | None = None) -> int:
         for bus in buses:
             bus.close()
         group.stop_all()
+    ev.close()
     with ev.lock:
         meta["wall_s"] = round(
             meta.get("wall_before_s", 0.0) + time.monotonic() - started, 1

@@ -159,4 +159,7 @@ def test_eval_with_the_expert_writes_leaderboard_results(tmp_path: Path) -> None
     assert (out / "traces" / "dev-town02-grid.json").exists()
     # drawn from the map the world service sent
     assert (out / "plots" / "dev-town01-broken-down.png").stat().st_size > 10_000
+    # drawn on the plot thread while the next route drives: none is lost
+    for name in ("dev-town02-grid", "dev-town01-broken-down"):
+        assert (out / "plots" / f"{name}.timeline.png").stat().st_size > 0
     assert "GLOBAL" in result.stdout
