@@ -37,6 +37,10 @@ from tests.unit.viz.mcap_read import read_recording
 
 ORIGIN = 1_700_000_000 * NS_PER_S
 RUN = "viz"
+WAIT_S = 120.0
+"""Bound on a wait for the bridge's thread (a map reply, the end of a route
+it works through: a dozen sensor frames rendered and compressed). Only a
+broken bridge comes near it; a loaded machine takes seconds, not minutes."""
 
 
 @pytest.fixture
@@ -66,7 +70,7 @@ def play(
     sim.publish(EVENTS, make_event(EventKind.ROUTE_STARTED, 0.0))
     for k, (truth, frame) in enumerate(zip(drive.truths, drive.sensors, strict=True)):
         if k == 1 and bridge is not None:
-            assert poll_until(lambda: bridge.stats.maps == 1, 30.0)
+            assert poll_until(lambda: bridge.stats.maps == 1, WAIT_S)
         sim.publish(TRUTH, truth)
         sim.publish(SENSORS, frame)
         if plans:
@@ -91,7 +95,7 @@ def play(
 def record(net, sim, drive, path: Path, **kwargs) -> Recorder:
     recorder = Recorder(FakeBus(net, run=RUN), path, origin_ns=ORIGIN, **kwargs)
     play(sim, drive, plans=kwargs.get("sensors", True), bridge=recorder.bridge)
-    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, 10.0)
+    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, WAIT_S)
     recorder.close()
     return recorder
 
@@ -168,7 +172,7 @@ def test_bad_input_is_counted_and_the_recording_goes_on(net, sim, drive, tmp_pat
     )
     sim.publish(SENSORS, broken)
     play(sim, drive, bridge=recorder.bridge)
-    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, 10.0)
+    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, WAIT_S)
     stats = recorder.close()
     counts = read_recording(path).counts
     assert bus.counters.get(f"malformed/{TRUTH.key(RUN)}") == 1
@@ -183,7 +187,7 @@ def test_without_a_map_the_world_is_still_recorded(net, drive, tmp_path):
     path = tmp_path / "run.mcap"
     recorder = Recorder(FakeBus(net, run=RUN), path, origin_ns=ORIGIN)
     play(sim, drive)
-    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, 30.0)
+    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, WAIT_S)
     stats = recorder.close()
     counts = read_recording(path).counts
     assert stats.maps == 0 and counts["/map"] == 0 and counts["/world/signals"] == 0
@@ -196,7 +200,7 @@ def test_no_sensors_leaves_the_sensor_topic_unsubscribed(net, sim, drive, tmp_pa
     assert not net.has_subscribers(SENSORS.key(RUN))
     assert net.has_subscribers(TRUTH.key(RUN))
     play(sim, drive, bridge=recorder.bridge)
-    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, 10.0)
+    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, WAIT_S)
     recorder.close()
     rec = read_recording(path)
     channels, counts = rec.channels, rec.counts
@@ -218,7 +222,7 @@ def test_record_until_stops_on_route_end_duration_or_signal(net, sim, drive, tmp
     try:
         assert record_until(recorder, stop, duration_s=0.05) == "duration"
         threading.Timer(0.05, lambda: play(sim, drive)).start()
-        assert record_until(recorder, stop, duration_s=30.0, routes=1) == "routes"
+        assert record_until(recorder, stop, duration_s=WAIT_S, routes=1) == "routes"
         stop.set()
         assert record_until(recorder, stop, routes=0) == "stop"
     finally:
@@ -230,12 +234,15 @@ def test_a_route_end_reported_twice_counts_once(net, sim, drive, tmp_path):
     recorder = Recorder(FakeBus(net, run=RUN), tmp_path / "a.mcap", origin_ns=ORIGIN)
     play(sim, drive)
     sim.publish(EVENTS, make_event(EventKind.ROUTE_ENDED, 0.6, message="Completed"))
-    assert poll_until(lambda: recorder.bridge.stats.received["events"] == 4, 10.0)
-    assert recorder.bridge.stats.routes_ended == 1
     sim.publish(EVENTS, make_event(EventKind.ROUTE_STARTED, 0.0, route_id="next"))
+    # an event is counted as received before it is handled: the fifth one
+    # (the next route's start) is taken once the repeated end is handled
+    assert poll_until(lambda: recorder.bridge.stats.received["events"] == 5, WAIT_S)
+    assert recorder.bridge.stats.routes_ended == 1
     sim.publish(EVENTS, make_event(EventKind.ROUTE_ENDED, 9.0, route_id="next"))
-    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 2, 10.0)
-    recorder.close()
+    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 2, WAIT_S)
+    stats = recorder.close()  # everything queued is handled by now
+    assert (stats.received["events"], stats.routes_ended) == (6, 2)
 
 
 def test_sensor_frames_arriving_late_keep_their_times(net, sim, drive, tmp_path):
@@ -244,14 +251,14 @@ def test_sensor_frames_arriving_late_keep_their_times(net, sim, drive, tmp_path)
     truths = drive.truths * 3  # 36 ticks of truth (ticks repeat: time is what counts)
     for k, truth in enumerate(truths):
         if k == 1:  # the map reply comes before the route ends (see play)
-            assert poll_until(lambda: recorder.bridge.stats.maps == 1, 30.0)
+            assert poll_until(lambda: recorder.bridge.stats.maps == 1, WAIT_S)
         sim.publish(TRUTH, truth.model_copy(update={"tick": k, "sim_time_s": k * 0.05}))
     for k, frame in enumerate(drive.sensors):  # 1.8 s of sim time behind
         sim.publish(
             SENSORS, frame.model_copy(update={"tick": k, "sim_time_s": k * 0.05})
         )
     sim.publish(EVENTS, make_event(EventKind.ROUTE_ENDED, 1.75))
-    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, 10.0)
+    assert poll_until(lambda: recorder.bridge.stats.routes_ended == 1, WAIT_S)
     recorder.close()
     rec = read_recording(path)
     assert rec.counts["/map"] == 1 and recorder.bridge.timeline.segments == 1
