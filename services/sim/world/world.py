@@ -13,9 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from schemas.common import EGO_ID, ActorFlag, VehicleMode
 from schemas.route import RouteSpec
 from schemas.sim import ActorKind, SignalState
-from services.driving.corridor import footprints
+from services.driving.corridor import Footprints, footprints
 from services.driving.geometry import box_corners, point_in_polygon, wrap_angle
 from services.driving.kinematics import (
     EGO_LENGTH_M,
@@ -25,6 +26,13 @@ from services.driving.kinematics import (
     bicycle_step,
 )
 from services.driving.lane_table import LaneTable
+from services.driving.right_of_way import (
+    Occupancy,
+    Occupant,
+    add_occupant,
+    distance_to_stop_line,
+    stopped_at_line,
+)
 from services.driving.road import Town
 from services.driving.route import PlannedRoute, plan_route
 from services.sim.scoring import (
@@ -35,10 +43,11 @@ from services.sim.scoring import (
 )
 from services.sim.world.pedestrians import Pedestrians, Walker
 from services.sim.world.physics import Physics
+from services.sim.world.placement import place_scenarios
 from services.sim.world.scenarios import Scenario, build_scenario
 from services.sim.world.sensors import Scene, SensorRig, SensorSpec
 from services.sim.world.towns import load_town
-from services.sim.world.traffic import FLAG_STATIC, Occupant, Traffic, VehicleMode
+from services.sim.world.traffic import EgoPose, Traffic, TrafficConfig, TrafficInputs
 
 __all__ = [
     "Control",
@@ -50,8 +59,10 @@ __all__ = [
     "WorldEvent",
 ]
 
-EGO_ID = 1
-"""Actor id of the ego."""
+EGO_COVER_EXCESS_M = 0.1
+"""The ego's footprint circles cover its corners, sticking out this much."""
+EGO_CLAIM_MPS = 1.0
+"""A moving ego claims the junction it approaches: NPCs treat it as granted."""
 DISTANCE_LIGHT_M = 15.0
 """Red lights whose stop line is this close are checked (LB1.0 RunningRedLightTest)."""
 STOP_PROXIMITY_M = 50.0
@@ -70,6 +81,8 @@ class WorldConfig:
     sensors: SensorSpec = field(default_factory=SensorSpec)
     parked_fraction: float = 0.35
     """Share of kerb parking spots holding a car."""
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    """How NPC vehicles drive."""
 
 
 @dataclass(frozen=True)
@@ -162,7 +175,13 @@ class World:
         start = self.route.dense[0]
         self.ego = Ego(float(start[0]), float(start[1]), self.route.heading_at(0.5))
         self._prev_pose = (self.ego.x, self.ego.y, self.ego.yaw)
-        self.traffic = Traffic(self.town, self.table, rng_traffic, self._new_id)
+        self.traffic = Traffic(
+            self.town,
+            self.table,
+            rng_traffic,
+            self._new_id,
+            config=self.config.traffic,
+        )
         self.peds = Pedestrians(self.town, rng_peds)
         self.props: list[dict] = []
         self._static_dirty = True
@@ -174,15 +193,25 @@ class World:
         self.progress_m = 0.0
         self.ended: str | None = None
         self.sensors = SensorRig(self.town, self.config.sensors, rng_sensors)
-        self._connector_runs = self._connector_marks()
         self._next_conn = self._next_connector_of_lane()
         self.ego_lane, self.ego_s = -1, 0.0
+        self._ego_stopped_at = math.nan
+        """When the ego stopped at the stop line of its lane (NaN: not yet)."""
+        self._ego_still_s = 0.0
+        """How long the ego has stood still."""
         self._locate_ego()
         self.scenarios: list[Scenario] = [
             build_scenario(s, i) for i, s in enumerate(spec.scenarios)
         ]
-        for scenario in self.scenarios:
-            scenario.setup(self)
+        spots = place_scenarios(
+            self.town,
+            self.route,
+            [(s.kind, s.params, s.spec.trigger_m) for s in self.scenarios],
+        )
+        for scenario, spot in zip(self.scenarios, spots, strict=True):
+            scenario.place(spot)
+            if scenario.spot is not None:
+                scenario.setup(self)
         self._update_statics()
         self._populate()
         self.physics = Physics(self.town.buildings)
@@ -208,12 +237,59 @@ class World:
         self._next_aid += 1
         return self._next_aid
 
-    def spawn_vehicle(self, lane: int, s: float, **kwargs) -> int:
-        """Place a (scenario) vehicle; returns its traffic slot."""
-        slot = self.traffic.add(self._new_id(), lane, s, **kwargs)
-        if kwargs.get("flags", 0) & FLAG_STATIC:
+    def spawn_vehicle(
+        self,
+        lane: int,
+        s: float,
+        *,
+        v: float = 0.0,
+        flags: ActorFlag | None = None,
+        mode: VehicleMode = VehicleMode.DRIVE,
+        lateral_m: float = 0.0,
+    ) -> int:
+        """Place a (scenario) vehicle on ``lane`` at ``s``; returns its actor id."""
+        aid = self._new_id()
+        self.traffic.add(aid, lane, s, v=v, flags=flags, mode=mode, lateral_m=lateral_m)
+        if flags is not None and flags & ActorFlag.STATIC:
             self._static_dirty = True
-        return slot
+        return aid
+
+    def _slot(self, aid: int) -> int | None:
+        return self.traffic.slot_of(aid)
+
+    def override_speed(self, aid: int, speed_mps: float | None) -> None:
+        """Cap a vehicle's desired speed (None: back to its lane's limit)."""
+        slot = self._slot(aid)
+        if slot is not None:
+            self.traffic.override_speed(slot, speed_mps)
+
+    def override_accel(self, aid: int, accel_mps2: float | None) -> None:
+        """Impose a vehicle's acceleration (None: back to car following)."""
+        slot = self._slot(aid)
+        if slot is not None:
+            self.traffic.override_accel(slot, accel_mps2)
+
+    def release(self, aid: int) -> None:
+        """Let a parked or stalled vehicle drive on."""
+        slot = self._slot(aid)
+        if slot is not None:
+            self.traffic.release(slot)
+            self._static_dirty = True
+
+    def set_route(self, aid: int, lanes: list[int]) -> None:
+        """Make a vehicle take ``lanes`` next."""
+        slot = self._slot(aid)
+        if slot is not None:
+            self.traffic.set_route(slot, lanes)
+
+    def vehicle_speed(self, aid: int) -> float | None:
+        """A vehicle's speed (None once it has left the world)."""
+        slot = self._slot(aid)
+        return None if slot is None else float(self.traffic.v[slot])
+
+    @property
+    def ego_speed_mps(self) -> float:
+        return self.ego.v
 
     def spawn_walker_scripted(
         self,
@@ -255,7 +331,7 @@ class World:
     def _update_statics(self) -> None:
         """Tell traffic which actors are static obstacles and which lanes they block."""
         tr = self.traffic
-        static = np.flatnonzero(tr.active & ((tr.flags & FLAG_STATIC) != 0))
+        static = np.flatnonzero(tr.active & ((tr.flags & ActorFlag.STATIC) != 0))
         tr.static_ids = {int(tr.aid[i]) for i in static} | {
             int(p["id"]) for p in self.props
         }
@@ -270,9 +346,14 @@ class World:
         tr.blocked_lanes = blocked
 
     def spot_free(self, lane: int, s: float, clearance_m: float) -> bool:
-        """Whether nothing stands within ``clearance_m`` of a lane position."""
+        """Whether no actor (the ego, vehicles, walkers, props) stands within
+        ``clearance_m`` of a lane position (buildings beside the road do not
+        count: the lane itself is clear of them)."""
         p = self.town.lanes[lane].position(s)
-        return self.physics.free(float(p[0]), float(p[1]), clearance_m)
+        others = self._all_xy()
+        return bool(
+            np.min(np.hypot(others[:, 0] - p[0], others[:, 1] - p[1])) >= clearance_m
+        )
 
     def _all_xy(self) -> np.ndarray:
         parts = [self.traffic.positions(), np.array([[self.ego.x, self.ego.y]])]
@@ -290,16 +371,20 @@ class World:
             count = traffic.parked or int(len(spots) * self.config.parked_fraction)
             chosen = rng.choice(len(spots), size=min(count, len(spots)), replace=False)
             start = np.array([self.ego.x, self.ego.y])
+            placed = self._all_xy()  # the ego and what scenarios placed
             for k in sorted(int(c) for c in chosen):
                 x, y, yaw = spots[k]
                 if math.hypot(x - start[0], y - start[1]) < 8.0:
+                    continue
+                # keep the kerb beside a scenario's props, cars and walkers free
+                if np.min(np.hypot(placed[:, 0] - x, placed[:, 1] - y)) < 6.0:
                     continue
                 slot = self.traffic.add(
                     self._new_id(),
                     0,
                     0.0,
                     mode=VehicleMode.PARKED,
-                    flags=FLAG_STATIC,
+                    flags=ActorFlag.STATIC,
                     pose=(x, y, yaw),
                     length=float(rng.uniform(4.2, 4.9)),
                 )
@@ -321,27 +406,8 @@ class World:
             if self.peds.add_background(self._new_id()) is None:
                 break
 
-    # -- route helpers for scenarios -------------------------------------------------
-    def _connector_marks(self) -> list[tuple[int, float, float]]:
-        lanes = self.route.dense_lane
-        s = np.concatenate(
-            (
-                [0.0],
-                np.cumsum(np.linalg.norm(np.diff(self.route.dense, axis=0), axis=1)),
-            )
-        )
-        runs = []
-        i = 0
-        while i < len(lanes):
-            j = i
-            while j + 1 < len(lanes) and lanes[j + 1] == lanes[i]:
-                j += 1
-            if self.town.lanes[int(lanes[i])].is_connector:
-                runs.append((int(lanes[i]), float(s[i]), float(s[j])))
-            i = j + 1
-        return runs
-
     def _next_connector_of_lane(self) -> dict[int, int]:
+        """The connector the route takes next from each of its lanes."""
         out: dict[int, int] = {}
         ids = self.route.lane_ids
         for k, lane in enumerate(ids):
@@ -350,20 +416,6 @@ class World:
                     out.setdefault(lane, nxt)
                     break
         return out
-
-    def route_next_connector(self, distance_m: float) -> tuple[int, float] | None:
-        """The next junction connector on the route and where it starts."""
-        for lane, d0, _ in self._connector_runs:
-            if d0 >= distance_m:
-                return lane, d0
-        return None
-
-    def route_junction_exit_after(self, distance_m: float) -> float | None:
-        """Where the route leaves the next junction (at or after ``distance_m``)."""
-        for _, _, d1 in self._connector_runs:
-            if d1 >= distance_m:
-                return d1
-        return None
 
     def control_noise(
         self, steer_std: float, throttle_std: float, duration_s: float
@@ -385,14 +437,18 @@ class World:
 
     # -- per-tick pieces ---------------------------------------------------------------
     def _signal_states(self) -> np.ndarray:
-        states = np.array(
-            [int(g.state_at(self.t)) for g in self.town.signal_groups], dtype=np.uint8
-        )
+        """Lamp state of every group now (forced phases included); also notes
+        how long each keeps its state in ``self._signal_left``."""
+        groups = self.town.signal_groups
+        states = np.array([int(g.state_at(self.t)) for g in groups], dtype=np.uint8)
+        left = np.array([g.time_to_change_s(self.t) for g in groups], dtype=np.float64)
         for gid, (state, until) in list(self._forced.items()):
             if self.t < until:
                 states[gid] = int(state)
+                left[gid] = until - self.t
             else:
                 del self._forced[gid]
+        self._signal_left = left
         return states
 
     def _locate_ego(self) -> None:
@@ -400,10 +456,24 @@ class World:
         found = self.town.locate(
             self.ego.x, self.ego.y, self.ego.yaw, near=self._near_ego
         )
+        lane = -1 if found is None else found[0]
+        if lane != self.ego_lane:
+            self._ego_stopped_at = math.nan
         if found is None:
             self.ego_lane, self.ego_s = -1, 0.0
-        else:
-            self.ego_lane, self.ego_s = found[0], found[1]
+            return
+        self.ego_lane, self.ego_s = found[0], found[1]
+        if (
+            math.isnan(self._ego_stopped_at)
+            and self.ego_lane in self.town.stop_of_lane
+            and stopped_at_line(
+                self.ego.v,
+                distance_to_stop_line(
+                    self.town, self.ego_lane, self.ego_s, self.ego.length
+                ),
+            )
+        ):
+            self._ego_stopped_at = self.t
 
     def _post_boxes(self) -> np.ndarray:
         posts = [lamp[:2] for g in self.town.signal_groups for lamp in g.lamps]
@@ -505,43 +575,29 @@ class World:
             "slots": idx,
         }
 
-    def _occupancy(self) -> dict[int, list[Occupant]]:
+    def _occupancy(self) -> Occupancy:
         tr = self.traffic
-        occ: dict[int, list[Occupant]] = {}
+        occ: Occupancy = {}
         idx = np.flatnonzero(tr.active & (tr.lane >= 0))
-        lanes = self.town.lanes
-        for i in idx:
-            lane_id = int(tr.lane[i])
-            here = Occupant(
-                int(i),
-                float(tr.s[i]),
-                float(tr.v[i]),
-                float(tr.length[i]),
-                next_lane=int(tr.path[i, 0]),
-            )
-            occ.setdefault(lane_id, []).append(here)
-            # a car changing lanes still fills the lane it is leaving
-            lateral = float(tr.lateral[i])
-            if abs(lateral) > 1.0:
-                lane = lanes[lane_id]
-                side, same = (
-                    (lane.left_id, lane.left_same_direction)
-                    if lateral > 0
-                    else (lane.right_id, lane.right_same_direction)
-                )
-                if side >= 0 and same:
-                    occ.setdefault(side, []).append(here)
+        lateral = tr.lateral[idx].tolist()
+        for here, off in zip(tr.occupants(idx), lateral, strict=True):
+            add_occupant(occ, self.town, here, off)
         if self.ego_lane >= 0:
-            nxt = self._next_conn.get(self.ego_lane, -1)
-            occ.setdefault(self.ego_lane, []).append(
+            e = self.ego
+            add_occupant(
+                occ,
+                self.town,
                 Occupant(
-                    -1,
+                    EGO_ID,
+                    self.ego_lane,
                     self.ego_s,
-                    self.ego.v,
-                    self.ego.length,
-                    priority=self.ego.v > 1.0,
-                    next_lane=nxt,
-                )
+                    e.v,
+                    e.length,
+                    next_lane=self._next_conn.get(self.ego_lane, -1),
+                    granted=e.v > EGO_CLAIM_MPS,
+                    stopped_at_s=self._ego_stopped_at,
+                    standing_s=self._ego_still_s,
+                ),
             )
         return occ
 
@@ -554,17 +610,23 @@ class World:
         self._actors_now = None
         dt = self.dt
         self._apply_control(control)
+        self._ego_still_s = self._ego_still_s + dt if self.ego.v < 0.1 else 0.0
         self._locate_ego()
         for scenario in self.scenarios:
             if not scenario.fired and self.progress_m >= scenario.trigger_m:
                 scenario.fired = True
-                scenario.trigger(self)
-                self.events.append(
-                    WorldEvent(
-                        "scenario_triggered",
-                        f"{scenario.id} triggered",
-                        detail={"scenario": scenario.id, "type": scenario.kind.value},
+                if scenario.spot is None:
+                    message = f"{scenario.id} skipped: {scenario.skipped}"
+                else:
+                    scenario.trigger(self)
+                    shift = scenario.spot.shift_m
+                    message = f"{scenario.id} triggered" + (
+                        f" (moved {shift:+.1f} m to a valid spot)"
+                        if abs(shift) > 0.05
+                        else ""
                     )
+                self.events.append(
+                    WorldEvent("scenario_triggered", message, detail=scenario.record())
                 )
             if scenario.fired and not scenario.done:
                 scenario.update(self)
@@ -573,21 +635,29 @@ class World:
             self._update_statics()
         self._signals = self._signal_states()
         actors = self._actors()
-        feet = footprints(
-            actors["ids"],
-            actors["x"],
-            actors["y"],
-            actors["yaw"],
-            actors["v"],
-            actors["length"],
-            actors["width"],
+        cols = [actors[k] for k in ("ids", "x", "y", "yaw", "v", "length", "width")]
+        # NPCs see the ego's whole box, corners too: it may stand at any angle
+        # across their path (in a junction, mid-pass), unlike cars in lanes
+        feet = Footprints.join(
+            footprints(*(c[:1] for c in cols), cover_excess_m=EGO_COVER_EXCESS_M),
+            footprints(*(c[1:] for c in cols)),
         )
-        occupancy = self._occupancy()
-        ego_xy = np.array([self.ego.x, self.ego.y])
-        if self.peds.walkers:
-            self.traffic.extra_xy = self.peds.states()[:, :2]
-        self.traffic.ego_yaw = self.ego.yaw
-        self.traffic.step(dt, self.t, feet, occupancy, self._signals, ego_xy)
+        e = self.ego
+        avoid = [self.peds.states()[:, :2]] if self.peds.walkers else []
+        if self.props:
+            avoid.append(np.array([[p["x"], p["y"]] for p in self.props]))
+        self.traffic.step(
+            TrafficInputs(
+                dt_s=dt,
+                t_s=self.t,
+                feet=feet,
+                occupancy=self._occupancy(),
+                signal_states=self._signals,
+                signal_left_s=self._signal_left,
+                ego=EgoPose(e.x, e.y, e.yaw, e.v),
+                avoid_xy=np.vstack(avoid) if avoid else np.zeros((0, 2)),
+            )
+        )
         vehicles = np.column_stack(
             (actors["x"], actors["y"], actors["yaw"], actors["v"])
         )[np.isin(actors["kinds"], (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))]
@@ -800,7 +870,7 @@ class World:
             np.float32
         )
         flags = np.concatenate(
-            (tr.flags[slots], np.zeros(n_walk), np.full(n_prop, FLAG_STATIC))
+            (tr.flags[slots], np.zeros(n_walk), np.full(n_prop, int(ActorFlag.STATIC)))
         ).astype(np.uint8)
         next_lanes = np.concatenate(
             (tr.path[slots, 0], np.full(n_walk + n_prop, -1))
