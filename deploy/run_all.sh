@@ -88,6 +88,15 @@ else
 fi
 cd "$ROOT"
 [ -f "$ROUTES" ] || { echo "run_all: no route file $ROUTES" >&2; exit 2; }
+if [ "$AGENT" != expert ]; then  # before any process starts
+  check=(-m services.eval.planner_check)
+  [ -n "$CHECKPOINT" ] && check+=(--checkpoint "$CHECKPOINT")
+  why="$("$PY" "${check[@]}")" || {
+    echo "run_all: --agent $AGENT needs the planner: $why" >&2
+    echo "run_all: (--agent expert runs without it)" >&2
+    exit 2
+  }
+fi
 [ -z "$ZENOH_CONFIG" ] || [ -f "$ZENOH_CONFIG" ] || { echo "run_all: no zenoh config $ZENOH_CONFIG" >&2; exit 2; }
 
 OUT="${OUT:-runs/run_all-$(date +%Y%m%d-%H%M%S)}"

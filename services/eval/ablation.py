@@ -471,6 +471,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--parallel", type=int, default=1, help="simulations side by side")
     p.add_argument("--workers", type=int, default=2, help="LLM workers for LeAD")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="PT",
+        help="planner weights of both agents (default: the shipped ones)",
+    )
     p.add_argument("--out", type=Path, default=None, help="output folder")
     p.add_argument("--resume", action="store_true", help="keep finished runs in --out")
     return p
@@ -480,6 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from services.eval.main import EXIT_INTERRUPTED
     from services.eval.main import main as eval_main
+    from services.eval.planner_check import planner_missing
     from services.sim.routes_file import RouteFileError, load_routes
 
     try:
@@ -488,12 +496,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lead ablation: {exc}", file=sys.stderr)
         return 2
     out = args.out or Path("runs") / time.strftime("ablation-%Y%m%d-%H%M%S")
+    to_drive = [
+        (agent, seed)
+        for seed in args.seeds
+        for agent in AGENTS
+        if not (args.resume and (out / f"{agent}-seed{seed}" / "results.json").exists())
+    ]
+    missing = planner_missing(args.checkpoint) if to_drive else None
+    if missing is not None:
+        print(
+            f"lead ablation: AD and LeAD need the planner: {missing}", file=sys.stderr
+        )
+        return 2
     runs: dict[str, dict[int, list[dict[str, Any]]]] = {a: {} for a in AGENTS}
     for seed in args.seeds:
         for agent in AGENTS:
             run_dir = out / f"{agent}-seed{seed}"
             results = run_dir / "results.json"
-            if not (args.resume and results.exists()):
+            if (agent, seed) in to_drive:
                 argv_eval = [
                     "--routes",
                     str(args.routes),
@@ -508,6 +528,8 @@ def main(argv: list[str] | None = None) -> int:
                 ]
                 if agent == "lead":
                     argv_eval += ["--workers", str(args.workers)]
+                if args.checkpoint is not None:
+                    argv_eval += ["--checkpoint", str(args.checkpoint)]
                 print(
                     f"lead ablation: {LABELS[agent]} seed {seed} -> {run_dir}",
                     flush=True,

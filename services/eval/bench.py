@@ -68,6 +68,7 @@ from services.eval.bench_world import (
     codec_round_trips_us,
     sample_sensor_frame,
 )
+from services.eval.planner_check import PlannerUnavailable, planner_missing
 
 __all__ = [
     "FULL",
@@ -76,6 +77,7 @@ __all__ = [
     "LocalProbes",
     "Probes",
     "build_report",
+    "error_lines",
     "machine_info",
     "main",
     "measure",
@@ -194,20 +196,15 @@ class LocalProbes:
     def planner(self, frames: list[SensorFrame], repeats: int) -> rep.PlannerSample:
         from services.eval.bench_world import planner_infer
 
+        reason = planner_missing()
+        if reason is not None:
+            raise PlannerUnavailable(reason)
         return planner_infer(frames, repeats)
 
     def stack(self) -> contextlib.AbstractContextManager[StackProbes]:
         from services.eval.bench_stack import BenchStack
 
-        return BenchStack(self.log_dir, planner=_planner_available())
-
-
-def _planner_available() -> bool:
-    try:
-        from services.fast_planner.config import DEFAULT_CHECKPOINT
-    except ImportError:
-        return False
-    return DEFAULT_CHECKPOINT.exists()
+        return BenchStack(self.log_dir, without_planner=planner_missing())
 
 
 def _version(package: str) -> str:
@@ -424,7 +421,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text + "\n")
+    for line in error_lines(report):
+        print(line, file=sys.stderr)
     return 1 if "errors" in report else 0
+
+
+def error_lines(report: dict[str, Any]) -> list[str]:
+    """What was not measured and why, a line each (for the terminal)."""
+    errors = dict(report.get("errors", {}))
+    missing = errors.pop("missing", None)
+    lines = [f"lead bench: {part} not measured: {why}" for part, why in errors.items()]
+    if missing:
+        lines.append(f"lead bench: figures left out: {missing}")
+    return lines
 
 
 if __name__ == "__main__":

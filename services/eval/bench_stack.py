@@ -34,6 +34,7 @@ from schemas.sim import AdminOp, AdminRequest, SimState, TimeMode
 from schemas.topics import ADMIN
 from services.common.procs import ProcessGroup
 from services.eval.bench_report import FastLoopSample, LlmSample, RunSample
+from services.eval.planner_check import PlannerUnavailable
 
 __all__ = ["AD_RUN", "EXPERT_RUN", "BenchStack", "timings_sample"]
 
@@ -97,12 +98,14 @@ def timings_sample(data: dict[str, Any], warmup_ticks: int) -> FastLoopSample:
 class BenchStack:
     """Router and services for the process-level figures (a context manager)."""
 
-    def __init__(self, log_dir: Path, *, planner: bool = True) -> None:
+    def __init__(self, log_dir: Path, *, without_planner: str | None = None) -> None:
+        """``without_planner``: why the AD run (planner, arbiter) is not
+        started, e.g. no checkpoint; None starts it."""
         self.log_dir = Path(log_dir)
         self.group = ProcessGroup(self.log_dir)
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         self.llm_port = _free_port()
-        self.with_planner = planner
+        self.without_planner = without_planner
         self._buses: dict[str, Any] = {}
 
     # -- life cycle ------------------------------------------------------------------
@@ -127,7 +130,7 @@ class BenchStack:
         g.wait_ready(router, "router ready", READY_TIMEOUT_S)
         peer = ["--connect", self.endpoint, "--log-level", "warning"]
         runs = [(EXPERT_RUN, [("expert", ["expert"])])]
-        if self.with_planner:
+        if self.without_planner is None:
             runs.append(
                 (
                     AD_RUN,
@@ -233,8 +236,8 @@ class BenchStack:
 
     def fast_loop(self, sim_s: float, warmup_ticks: int) -> FastLoopSample:
         """The AD stack (world, planner, arbiter --no-llm) in lockstep."""
-        if not self.with_planner:
-            raise RuntimeError("the stack was started without the planner")
+        if self.without_planner is not None:
+            raise PlannerUnavailable(self.without_planner)
         return self.lockstep(AD_RUN, bench_route(), sim_s, warmup_ticks)
 
     def expert_run(self, sim_s: float, warmup_ticks: int) -> RunSample:

@@ -41,6 +41,7 @@ from services.common.cli import EXIT_CONFIG, add_logging_arguments
 from services.common.log import configure_logging, get_logger
 from services.common.procs import ProcessGroup
 from services.common.zenoh_settings import ZenohSettings
+from services.eval.planner_check import planner_missing
 from services.eval.progress import Progress, SlotView
 from services.eval.report import (
     format_table,
@@ -176,6 +177,13 @@ def build_parser() -> argparse.ArgumentParser:
         "(e.g. a user and password for a router with accounts)",
     )
     p.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="PT",
+        help="planner weights for --agent ad and lead (default: the shipped ones)",
+    )
+    p.add_argument(
         "--time-mode",
         choices=[m.value for m in TimeMode],
         default=TimeMode.LOCKSTEP.value,
@@ -198,9 +206,11 @@ def _start_stack(
     agent: str,
     workers: int = 2,
     config: Path | None = None,
+    checkpoint: Path | None = None,
 ) -> None:
     """Start one world service and the stack of ``agent`` on run id ``run``
-    (separate processes)."""
+    (separate processes); ``checkpoint``: the planner's weights, if not the
+    shipped ones."""
     common = ["--connect", endpoint, "--run", run, "--log-json"]
     if config is not None:
         common += ["--config", str(config)]
@@ -210,8 +220,9 @@ def _start_stack(
         drivers = [(f"expert-{run}", "expert ready", ["expert", *common])]
     else:
         no_llm = ["--no-llm"] if agent == "ad" else []
+        weights = [] if checkpoint is None else ["--checkpoint", str(checkpoint)]
         drivers = [
-            (f"planner-{run}", "planner ready", ["planner", *common]),
+            (f"planner-{run}", "planner ready", ["planner", *weights, *common]),
             (f"arbiter-{run}", "arbiter ready", ["arbiter", *no_llm, *common]),
         ]
         if agent == "lead":
@@ -528,6 +539,14 @@ def main(argv: list[str] | None = None) -> int:
     if not runs:
         print("lead eval: no route selected", file=sys.stderr)
         return EXIT_CONFIG
+    if not args.join and args.agent != "expert":
+        reason = planner_missing(args.checkpoint)
+        if reason is not None:  # one sentence now, not a dead child process later
+            print(
+                f"lead eval: --agent {args.agent} needs the planner: {reason}",
+                file=sys.stderr,
+            )
+            return EXIT_CONFIG
     out = args.out or Path("runs") / time.strftime("eval-%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     meta: dict[str, Any] = {
@@ -586,7 +605,13 @@ def main(argv: list[str] | None = None) -> int:
                 run_ids = [f"eval{os.getpid()}-{k}" for k in range(parallel)]
                 for run_id in run_ids:
                     _start_stack(
-                        group, endpoint, run_id, args.agent, args.workers, args.config
+                        group,
+                        endpoint,
+                        run_id,
+                        args.agent,
+                        args.workers,
+                        args.config,
+                        args.checkpoint,
                     )
             for run_id in run_ids:
                 bus = ZenohBus(_session(endpoint, args.config), run=run_id)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from services.eval.planner_check import planner_missing
 from tests.contract.lb1_results import ResultsFile
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -101,6 +103,42 @@ def test_a_python_without_venv_gets_a_clear_message(tmp_path: Path) -> None:
     version = f"{sys.version_info[0]}.{sys.version_info[1]}"
     assert f"apt-get install python{version}-venv" in result.stderr
     assert not venv.exists()
+
+
+def test_a_planner_agent_without_its_weights_is_refused_before_anything_starts(
+    tmp_path: Path,
+) -> None:
+    """run_all, lead eval and lead ablation say in one line that the planner's
+    weights are missing, and exit 2 before a process or a folder exists."""
+    weights = tmp_path / "none.pt"
+    reason = planner_missing(weights)
+    assert reason is not None
+    out = tmp_path / "out"
+    lead_cmd = [sys.executable, "-m", "services.lead"]
+    cases = [
+        (
+            ["bash", "deploy/run_all.sh", "--agent", "lead"],
+            "run_all: --agent lead needs the planner: ",
+        ),
+        (
+            [*lead_cmd, "eval", "--agent", "ad"],
+            "lead eval: --agent ad needs the planner: ",
+        ),
+        ([*lead_cmd, "ablation"], "lead ablation: AD and LeAD need the planner: "),
+    ]
+    for argv, says in cases:
+        routes = ["--routes", "routes/demo.yaml"]
+        run = subprocess.run(
+            [*argv, *routes, "--checkpoint", str(weights), "--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=ROOT,
+            env={**os.environ, "LEAD_PYTHON": sys.executable},
+        )
+        assert run.returncode == 2, run.stdout + run.stderr
+        assert says + reason in run.stderr
+        assert "started" not in run.stdout and not out.exists()
 
 
 def test_help_lists_the_working_commands() -> None:

@@ -12,7 +12,14 @@ from pathlib import Path
 
 import pytest
 
-from services.eval.bench import FULL, QUICK, BenchSizes, LocalProbes, build_report
+from services.eval.bench import (
+    FULL,
+    QUICK,
+    BenchSizes,
+    LocalProbes,
+    build_report,
+    error_lines,
+)
 from services.eval.bench_report import (
     REQUIRED_KEYS,
     FastLoopSample,
@@ -24,7 +31,8 @@ from services.eval.bench_report import (
     growth,
     missing_or_bad,
 )
-from services.eval.bench_stack import timings_sample
+from services.eval.bench_stack import BenchStack, timings_sample
+from services.eval.planner_check import PlannerUnavailable, planner_missing
 
 TINY = BenchSizes(
     world_ticks=12,
@@ -202,3 +210,53 @@ def test_quick_and_full_sweep_the_traffic_and_the_workers_alike() -> None:
     for sizes in (QUICK, FULL):
         assert sizes.npc_counts == (10, 50, 100, 200)
         assert sizes.llm_counts == (1, 2, 4)
+
+
+class NoPlannerStack(StubStack):
+    def fast_loop(self, sim_s: float, warmup_ticks: int) -> FastLoopSample:
+        raise PlannerUnavailable("no planner checkpoint at p.pt")
+
+
+class NoPlanner(StubProbes):
+    def planner(self, frames, repeats: int) -> PlannerSample:
+        raise PlannerUnavailable("no planner checkpoint at p.pt")
+
+    def stack(self):
+        return contextlib.nullcontext(NoPlannerStack())
+
+
+def test_without_the_planner_its_figures_are_left_out_with_the_reason() -> None:
+    report = build_report(TINY, NoPlanner())
+    errors = report["errors"]
+    reason = "PlannerUnavailable: no planner checkpoint at p.pt; planner_infer_ms"
+    assert errors["planner"].startswith(reason)
+    assert errors["fast_loop"] == errors["planner"]
+    assert {"planner_infer_ms_p50", "fast_loop_ms_p99", "closed_loop_rtf"} <= set(
+        missing_or_bad(report)
+    )
+    # the figures that need no planner are all there
+    for key in ("world_tick_ms_p50", "sim_expert_rtf", "llm_scaling_4v1"):
+        assert report[key] > 0, key
+    lines = error_lines(report)
+    assert lines[0] == f"lead bench: planner not measured: {errors['planner']}"
+    assert lines[-1].startswith("lead bench: figures left out: ")
+    assert "closed_loop_rtf" in lines[-1]
+
+
+def test_the_planner_is_measured_or_refused_with_the_reason(tmp_path: Path) -> None:
+    """The real probe: the shipped checkpoint on a frame when it is here,
+    else the reason, with no process started for the loop."""
+    reason = planner_missing()
+    probes = LocalProbes(tmp_path)
+    stack = BenchStack(tmp_path, without_planner=reason)
+    if reason is None:
+        sample = probes.planner([], 3)
+        assert len(sample.infer_ms) == 3 and sample.threads >= 1
+        assert sample.model_id
+        return
+    with pytest.raises(PlannerUnavailable) as caught:
+        probes.planner([], 3)
+    assert caught.value.reason == reason
+    with pytest.raises(PlannerUnavailable, match="closed_loop_rtf"):
+        stack.fast_loop(1.0, 1)
+    assert not stack.group.children
