@@ -267,3 +267,46 @@ def test_a_resume_of_another_evaluation_is_refused(tmp_path: Path) -> None:
     text, _ = run.communicate(timeout=120)
     assert run.returncode == 2
     assert "cannot resume" in text and "agent: 'lead' -> 'expert'" in text
+
+
+def routes_loaded(log: Path) -> list[str]:
+    """Route ids a world service loaded, from its JSON log lines."""
+    ids = []
+    for line in log.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            continue
+        if entry.get("event") == "route loaded":
+            ids.append(entry["route"])
+    return ids
+
+
+@pytest.mark.slow
+def test_two_simulations_side_by_side_drive_each_route_as_one_alone(
+    tmp_path: Path,
+) -> None:
+    """``--parallel 2``: two stacks on one router under their own run ids,
+    each driving its share of the routes; every record and trace is the one
+    ``--parallel 1`` gives."""
+    routes = tmp_path / "short.yaml"
+    routes.write_text(ROUTES)
+    common = ["--routes", str(routes), "--agent", "expert", "--no-plots"]
+    common += ["--repetitions", "2"]
+    outs = {n: tmp_path / f"parallel{n}" for n in (1, 2)}
+    for n, out in outs.items():
+        run = lead_eval(*common, "--out", str(out), "--parallel", str(n))
+        text, _ = run.communicate(timeout=400)
+        assert run.returncode == 0, text
+
+    assert comparable(outs[2]) == comparable(outs[1])
+    glob, records, _ = comparable(outs[2])
+    assert glob["status"] == "Completed" and len(records) == 4
+    assert [r["lead"]["town"] for r in records] == ["town02"] * 2 + ["town01"] * 2
+    data = json.loads((outs[2] / "results.json").read_text())
+    assert data["lead"]["parallel"] == 2
+    # two world services, each loaded only what it drove: four routes in all
+    logs = sorted((outs[2] / "logs").glob("sim-*.log"))
+    shares = [routes_loaded(log) for log in logs]
+    assert len(shares) == 2 and all(shares), shares
+    assert sorted(shares[0] + shares[1]) == ["s-town01"] * 2 + ["s-town02"] * 2

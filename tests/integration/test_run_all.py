@@ -4,7 +4,6 @@ nothing left running afterwards, also after Ctrl-C."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -17,11 +16,12 @@ from pathlib import Path
 import pytest
 import yaml
 
+from services.eval.planner_check import planner_missing
+
 pytestmark = [pytest.mark.slow, pytest.mark.zenoh]
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "deploy" / "run_all.sh"
-HAS_PLANNER = importlib.util.find_spec("services.fast_planner.main") is not None
 
 
 def run_all(*args: str, out: Path) -> subprocess.Popen[str]:
@@ -71,10 +71,41 @@ def case_study(tmp_path: Path) -> Path:
     return path
 
 
-@pytest.mark.skipif(not HAS_PLANNER, reason="lead planner is not in this tree yet")
+def assert_results_on_disk(out: Path, route: str) -> dict:
+    """results.json, the route's plots, trace and recording; the results."""
+    data = json.loads((out / "results.json").read_text())
+    assert (out / "plots" / f"{route}.png").stat().st_size > 10_000
+    assert (out / "plots" / f"{route}.timeline.png").exists()
+    assert (out / "plots" / "scores.png").exists()
+    assert (out / "recordings" / f"{route}.mcap").stat().st_size > 0
+    assert (out / "recordings" / "foxglove-layout.json").exists()
+    assert (out / "traces" / f"{route}.json").exists()
+    return data
+
+
+def test_the_expert_drives_the_case_study_and_leaves_nothing_running(
+    tmp_path: Path,
+) -> None:
+    """The whole job without the planner: it completes, prints the table and
+    leaves results, plots and a recording."""
+    out = tmp_path / "run"
+    proc = run_all("--agent", "expert", "--routes", str(case_study(tmp_path)), out=out)
+    output, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, output
+    assert "GLOBAL (1/1 routes)" in output and "run_all: wall time" in output
+    assert_nothing_left(output, expected=3)  # router, sim, expert
+    data = assert_results_on_disk(out, "case-study-broken-down-car")
+    (record,) = data["_checkpoint"]["records"]
+    assert data["lead"]["agent"] == "expert"
+    assert record["status"] == "Completed", record
+
+
 def test_the_lead_stack_drives_the_case_study_and_leaves_nothing_running(
     tmp_path: Path,
 ) -> None:
+    missing = planner_missing()
+    if missing is not None:  # a failure, not a skip: this is the main job
+        pytest.fail(f"the LeAD stack needs the planner: {missing}")
     out = tmp_path / "run"
     proc = run_all("--routes", str(case_study(tmp_path)), "--workers", "2", out=out)
     output, _ = proc.communicate(timeout=900)
@@ -82,16 +113,12 @@ def test_the_lead_stack_drives_the_case_study_and_leaves_nothing_running(
     assert "GLOBAL (1/1 routes)" in output
     # router, sim, two workers, planner, arbiter: separate processes
     assert_nothing_left(output, expected=6)
-    data = json.loads((out / "results.json").read_text())
+    data = assert_results_on_disk(out, "case-study-broken-down-car")
     (record,) = data["_checkpoint"]["records"]
     assert data["lead"]["agent"] == "lead"
     decisions = record["lead"]["decisions"]
     assert decisions, "the slow system was never asked"
     assert all(d["backend"] == "rule" for d in decisions)
-    assert (out / "plots" / "case-study-broken-down-car.png").stat().st_size > 10_000
-    assert (out / "plots" / "case-study-broken-down-car.timeline.png").exists()
-    assert (out / "plots" / "scores.png").exists()
-    assert (out / "recordings" / "case-study-broken-down-car.mcap").stat().st_size > 0
     trace = json.loads((out / "traces" / "case-study-broken-down-car.json").read_text())
     assert trace["arbiter"]["rows"], "no arbiter state was sampled"
 
