@@ -142,6 +142,16 @@ class FastSafetyConfig(ServiceConfig):
 class HandoffConfig(ServiceConfig):
     """The handoff state machine (``services/arbiter/modes.py``)."""
 
+    signal_stall_m: float = Field(
+        default=15.0,
+        ge=0.0,
+        description=(
+            "a plan that stands this close before a signalised junction's entry "
+            "(by the map) is taken as stopping for its light, not as a stalled "
+            "planner: the planner's waypoints may see a red its light head misses"
+        ),
+    )
+
     stale_plan_s: float = Field(
         default=0.2, gt=0.0, description="no fresh plan for this long: SAFE_STOP"
     )

@@ -49,6 +49,7 @@ __all__ = [
     "locate",
     "next_command",
     "road_context",
+    "signal_ahead_within",
 ]
 
 LOOK_AHEAD_M = 200.0
@@ -166,6 +167,16 @@ def junction_ahead(
             return None
         lane = nxt
     return None
+
+
+def signal_ahead_within(town: Town, place: Placement, limit_m: float) -> bool:
+    """Whether the car drives towards a signalised junction whose entry is at
+    most ``limit_m`` ahead (not when it is already inside one)."""
+    ahead = junction_ahead(town, place, limit_m=limit_m)
+    if ahead is None or ahead[1] is None:
+        return False
+    junction_id, approach, _ = ahead
+    return junction_rule(town, junction_id, approach) is JunctionRule.SIGNAL
 
 
 def junction_rule(town: Town, junction_id: int, approach: Lane | None) -> JunctionRule:

@@ -67,8 +67,15 @@ from services.arbiter.modes import (
     SlowStatus,
     next_mode,
 )
-from services.arbiter.safety import FastController, FastResult
-from services.arbiter.scene import PoseFilter, RouteProgress, build_query, next_command
+from services.arbiter.safety import FastController, FastResult, Rule
+from services.arbiter.scene import (
+    PoseFilter,
+    RouteProgress,
+    build_query,
+    locate,
+    next_command,
+    signal_ahead_within,
+)
 from services.arbiter.slow_safety import SlowController, SlowResult
 from services.arbiter.tracking import Actuation
 from services.arbiter.workers import Consultation, WorkerClient
@@ -224,13 +231,19 @@ class ArbiterService:
         if held and plan is not None:
             route.memory.observe(t, np.asarray(plan.objects), pose)
         answer = self._answer_due(frame, fast)
+        at_signal = (
+            fast is not None
+            and fast.rule is Rule.PLAN_STOP
+            and route.town is not None
+            and self._signal_near(route.town, pose)
+        )
         inputs = HandoffInputs(
             sim_time_s=t,
             dt_s=dt,
             plan_age_s=age,
             speed_mps=frame.speed_mps,
-            obstacle_hold=bool(fast and fast.obstacle_hold),
-            traffic_stop=bool(fast and fast.traffic_stop),
+            obstacle_hold=bool(fast and fast.obstacle_hold) and not at_signal,
+            traffic_stop=bool(fast and fast.traffic_stop) or at_signal,
             llm_enabled=self.client is not None,
             live_workers=len(self.client.live()) if self.client else 0,
             answer=answer,
@@ -497,6 +510,12 @@ class ArbiterService:
             self.slow.stop()
             self._drop_query(self.handoff.reason)
             self._end_record(f"cancelled: {self.handoff.reason}")
+
+    def _signal_near(self, town: Town, pose: tuple[float, float, float]) -> bool:
+        place = locate(town, *pose)
+        return place is not None and signal_ahead_within(
+            town, place, self.cfg.handoff.signal_stall_m
+        )
 
     def _send_query(
         self,

@@ -18,6 +18,7 @@ from services.arbiter.scene import (
     lane_count,
     next_command,
     road_context,
+    signal_ahead_within,
 )
 from services.driving.map_codec import map_data, town_from_map
 from services.driving.road import Town
@@ -92,6 +93,22 @@ def test_junction_ahead_and_its_rule_from_the_map(town01: Town) -> None:
     road, _ = road_context(town01, Placement(connector, 1.0, 0.0))
     assert road.in_junction and road.distance_to_junction_m == 0.0
     assert road.adjacent == []
+
+
+def test_a_signalised_entry_close_ahead_is_told_from_a_far_or_unsignalised_one(
+    town01: Town,
+) -> None:
+    town02 = town_from_map(map_data(load_town("town02")))
+    lane = town02.lanes[min(town02.signal_of_lane)]
+    end = lane.stop_s_m if lane.stop_s_m is not None else lane.length
+    assert signal_ahead_within(town02, Placement(lane, end - 10.0, 0.0), 15.0)
+    assert not signal_ahead_within(town02, Placement(lane, end - 25.0, 0.0), 15.0)
+    stop_lane = town01.lanes[min(town01.stop_of_lane)]
+    stop_end = stop_lane.stop_s_m or stop_lane.length
+    near_stop = Placement(stop_lane, stop_end - 5.0, 0.0)
+    assert not signal_ahead_within(town01, near_stop, 15.0)
+    connector = next(ln for ln in town01.lanes if ln.is_connector)
+    assert not signal_ahead_within(town01, Placement(connector, 1.0, 0.0), 15.0)
 
 
 def test_far_junctions_are_not_ahead(town01: Town) -> None:
