@@ -20,6 +20,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "run the world service; `lead sim render` draws a town",
     ),
     "expert": ("services.sim.expert_main", "drive routes with the privileged expert"),
+    "planner": (
+        "services.fast_planner.main",
+        "run the end-to-end planner: sensor frames in, plans out",
+    ),
+    "collect": (
+        "services.fast_planner.collect",
+        "drive the expert over random routes and save planner training data",
+    ),
+    "train": (
+        "services.fast_planner.train",
+        "train the planner network on collected data (CPU)",
+    ),
     "eval": (
         "services.eval.main",
         "drive every route of a file and score it like Leaderboard 1.0",

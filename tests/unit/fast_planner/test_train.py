@@ -1,0 +1,141 @@
+"""``lead train`` on a tiny dataset: checkpoint, config and metrics written,
+resumable by epoch, seeded, open-loop metrics that measure what they say."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from services.common.errors import ConfigError
+from services.fast_planner.checkpoint import load_checkpoint
+from services.fast_planner.config import ModelConfig, TrainConfig
+from services.fast_planner.train import main, train
+from services.fast_planner.training import open_loop_metrics
+from tests.unit.fast_planner.conftest import write_dataset
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("ds")
+    write_dataset(root, {0: ("train", 12), 1: ("val", 6), 2: ("train", 4)})
+    return root
+
+
+def cfg(tiny: ModelConfig, **kw) -> TrainConfig:
+    return TrainConfig(model=tiny, batch_size=4, warmup_steps=2, threads=1, **kw)
+
+
+def test_training_writes_a_loadable_checkpoint_and_resumes(
+    data: Path, tmp_path: Path, tiny: ModelConfig
+) -> None:
+    out = tmp_path / "ck" / "planner.pt"
+    # a run cut short by its time limit after epoch 1 ...
+    report = train(data, out, cfg(tiny, epochs=2, max_minutes=1e-6))
+    assert report["epochs"] == 1 and report["stopped_early"]
+    assert report["data"]["frames_train"] == 16
+    _, model_id = load_checkpoint(out)
+    assert model_id == report["model_id"]
+    metrics = json.loads((out.parent / "metrics.json").read_text())
+    for key in ("ade_m", "fde_2s_m", "object_recall_20m", "red_light_recall"):
+        assert key in metrics["metrics"]
+    first = metrics["history"][0]
+    # ... resumes after epoch 1 when run again
+    report2 = train(data, out, cfg(tiny, epochs=2))
+    assert not report2["stopped_early"]
+    assert [h["epoch"] for h in report2["history"]] == [1, 2]
+    assert report2["history"][0] == first
+    # a different run refuses the old state
+    with pytest.raises(ConfigError, match="other settings"):
+        train(data, out, cfg(tiny, epochs=2, lr=0.01))
+
+
+def test_the_same_seed_gives_the_same_weights(
+    data: Path, tmp_path: Path, tiny: ModelConfig
+) -> None:
+    a = train(data, tmp_path / "a" / "p.pt", cfg(tiny, epochs=1))
+    b = train(data, tmp_path / "b" / "p.pt", cfg(tiny, epochs=1))
+    assert a["model_id"].split("-")[1] == b["model_id"].split("-")[1]
+
+
+def test_cli_reads_settings_and_names_bad_data(
+    data: Path, tmp_path: Path, tiny: ModelConfig, capsys
+) -> None:
+    settings = tmp_path / "train.yaml"
+    settings.write_text(
+        yaml.safe_dump(cfg(tiny, epochs=1).model_dump(mode="json", exclude={"threads"}))
+    )
+    out = tmp_path / "cli" / "planner.pt"
+    assert (
+        main(
+            [
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--settings",
+                str(settings),
+                "--threads",
+                "1",
+            ]
+        )
+        == 0
+    )
+    printed = capsys.readouterr().out
+    assert "waypoint FDE at 2 s [m]" in printed and "red-light recall" in printed
+    assert out.exists() and out.with_suffix(".json").exists()
+    assert main(["--data", str(tmp_path / "none"), "--out", str(out)]) == 2
+    assert "manifest.json: cannot read" in capsys.readouterr().err
+
+
+def test_open_loop_metrics_count_what_they_claim() -> None:
+    truth_wp = np.zeros((2, 6, 2), np.float32)
+    pred_wp = truth_wp.copy()
+    pred_wp[:, :, 0] = 1.0  # 1 m off everywhere
+    pred_wp[0, 3, 0] = 3.0  # 3 m off at 2 s in one frame
+    objects_true = [
+        np.array(
+            [
+                [5.0, 0, 0, 0, 4, 2, 1, 9],
+                [15.0, 2, 0, 0, 4, 2, 1, 9],
+                [30.0, 0, 0, 0, 4, 2, 1, 9],
+            ],
+            np.float32,
+        ),
+        np.zeros((0, 8), np.float32),
+    ]
+    objects_pred = [
+        np.array(
+            [[5.5, 0.5, 0, 0, 4, 2, 0.9, 1], [40.0, 0, 0, 0, 4, 2, 0.9, 1]], np.float32
+        ),
+        np.array([[3.0, 3.0, 0, 0, 4, 2, 0.9, 1]], np.float32),
+    ]
+    probs = np.array([[0.9, 0.1, 0.6], [0.2, 0.7, 0.4]])
+    flags = np.array([[1, 0, 1], [1, 1, 0]], np.float32)
+    m = open_loop_metrics(
+        pred_wp,
+        truth_wp,
+        0.5,
+        objects_pred,
+        objects_true,
+        probs,
+        flags,
+        np.array([10.0, np.nan]),
+        np.array([12.0, 5.0]),
+    )
+    assert m["ade_m"] == pytest.approx((11 * 1.0 + 3.0) / 12)
+    assert m["fde_m"] == pytest.approx(1.0)
+    assert m["fde_2s_m"] == pytest.approx(2.0)
+    # in range: 2 labelled (5 m, 15 m), 1 recalled; 2 detections in range, 1 right
+    assert m["object_recall_20m"] == pytest.approx(0.5)
+    assert m["object_precision_20m"] == pytest.approx(0.5)
+    assert m["red_light_recall"] == pytest.approx(0.5)
+    assert m["red_light_precision"] == pytest.approx(1.0)
+    assert m["stop_sign_recall"] == pytest.approx(1.0)
+    assert m["stop_line_mae_m"] == pytest.approx(2.0)
+    assert m["stop_line_presence_acc"] == pytest.approx(0.5)
+    assert torch.get_num_threads() == 1
