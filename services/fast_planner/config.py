@@ -46,7 +46,7 @@ class ModelConfig(BaseModel):
     encoder_layers: int = Field(default=2, ge=1)
     decoder_layers: int = Field(default=1, ge=1)
     ffn: int = Field(default=192, ge=16)
-    dropout: float = Field(default=0.0, ge=0.0, lt=1.0)
+    dropout: float = Field(default=0.1, ge=0.0, lt=1.0)
     # outputs
     waypoints: int = Field(default=6, ge=4, le=12)
     waypoint_dt_s: float = Field(default=0.5, gt=0.0)
@@ -81,12 +81,17 @@ class TrainConfig(ServiceConfig):
     """Settings of ``lead train``."""
 
     seed: int = 0
-    epochs: int = Field(default=12, ge=1)
+    epochs: int = Field(default=6, ge=1)
     batch_size: int = Field(default=32, ge=1)
     lr: float = Field(default=1.5e-3, gt=0.0)
     weight_decay: float = Field(default=1e-4, ge=0.0)
     warmup_steps: int = Field(default=200, ge=0)
-    threads: int | None = Field(default=None, ge=1, description="torch threads")
+    threads: int = Field(
+        default=1,
+        ge=1,
+        description="torch threads; more only on an otherwise idle machine "
+        "(OpenMP threads stall when other processes share the cores)",
+    )
     max_minutes: float | None = Field(
         default=None, gt=0.0, description="stop after the epoch that passes this"
     )
@@ -94,6 +99,9 @@ class TrainConfig(ServiceConfig):
     object_weight: float = 1.0
     flag_weight: float = 1.0
     stop_line_weight: float = 1.0
+    signal_weight: float = Field(
+        default=0.5, ge=0.0, description="auxiliary signal-colour loss"
+    )
     red_light_pos_weight: float = Field(
         default=2.0, gt=0.0, description="BCE weight of positive red-light frames"
     )

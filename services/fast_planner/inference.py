@@ -79,7 +79,7 @@ class Planner:
             net, self.model_id = load_checkpoint(config.checkpoint)
         else:
             self.model_id = "in-memory"
-        self.net = fold_batch_norms(net.eval())
+        self.net = fold_batch_norms(net.eval()).to(memory_format=torch.channels_last)
         self.cfg = net.cfg
         self.frames = 0
 

@@ -36,6 +36,7 @@ from services.fast_planner.config import ModelConfig
 
 __all__ = [
     "OBJECT_MAP_CHANNELS",
+    "SIGNAL_CLASSES",
     "PlannerNet",
     "PlannerOutput",
     "decode_objects",
@@ -45,6 +46,8 @@ COMMANDS = len(NavCommand)
 SPEED_SCALE_MPS = 10.0
 TARGET_SCALE_M = 40.0
 VELOCITY_SCALE_MPS = 5.0
+SIGNAL_CLASSES = 4
+"""No signal near, green, yellow, red (SignalState codes 0-3)."""
 OBJECT_MAP_CHANNELS = 9
 """Before the class logits: heat, offset row/col, log length/width,
 sin/cos heading, velocity x/y (scaled by VELOCITY_SCALE_MPS)."""
@@ -133,8 +136,11 @@ class PlannerOutput:
     waypoints: torch.Tensor
     """(B, N, 2) metres, ego frame."""
     state: torch.Tensor
-    """(B, 5) logits: red light, stop sign, junction, stop line near; then the
-    stop-line distance as a fraction of stop_line_range_m (pre-sigmoid)."""
+    """(B, 5 + SIGNAL_CLASSES): logits of red light, stop sign, junction and
+    "a stop line is near"; the stop-line distance as a fraction of
+    stop_line_range_m (pre-sigmoid); then logits of the colour of the signal
+    governing the next entry when its line is near (none, green, yellow,
+    red), an auxiliary task that makes the network read the lamps."""
     object_map: torch.Tensor
     """(B, OBJECT_MAP_CHANNELS + classes, S, S)."""
 
@@ -171,7 +177,9 @@ class PlannerNet(nn.Module):
         self.decoder = nn.TransformerDecoder(dec, cfg.decoder_layers)
         self.queries = nn.Parameter(torch.zeros(1, cfg.waypoints + 1, d))
         self.wp_head = nn.Linear(d, 2)
-        self.state_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 5))
+        self.state_head = nn.Sequential(
+            nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 5 + SIGNAL_CLASSES)
+        )
         # FPN back to stride 4 for the dense object map
         self.up16 = nn.Conv2d(d, c8, 1)
         self.lat8 = nn.Conv2d(c8, c8, 1)
@@ -186,6 +194,8 @@ class PlannerNet(nn.Module):
         )
         self.obj_out = nn.Conv2d(h, OBJECT_MAP_CHANNELS + cfg.object_classes, 1)
         self._init()
+        # channels-last convolutions run about a quarter faster on CPU
+        self.to(memory_format=torch.channels_last)
 
     def _init(self) -> None:
         for p in (self.bev_pos, self.cam_pos, self.meas_pos, self.queries):
@@ -209,7 +219,7 @@ class PlannerNet(nn.Module):
         (B, 3, 4, W); ``speed_mps`` (B,); ``target_xy_m`` (B, 2); ``command``
         (B,) NavCommand codes."""
         cfg = self.cfg
-        x = bev.float() * (1.0 / 255.0)
+        x = (bev.float() * (1.0 / 255.0)).contiguous(memory_format=torch.channels_last)
         f4, f8, f16 = self.bev(x)
         b = x.shape[0]
         bev_tok = self.bev_proj(f16.flatten(2).transpose(1, 2)) + self.bev_pos

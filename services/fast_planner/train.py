@@ -128,7 +128,7 @@ def train(
     progress: Progress | None = None,
 ) -> dict:
     """Train (or resume), write the checkpoint and metrics; returns the metrics."""
-    threads = cfg.threads or os.cpu_count() or 1
+    threads = cfg.threads
     torch.set_num_threads(threads)
     dirs = [Path(data)] if isinstance(data, str | Path) else [Path(d) for d in data]
     parts = [_check_data(d, cfg) for d in dirs]

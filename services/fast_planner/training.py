@@ -20,6 +20,7 @@ from services.fast_planner.config import ModelConfig, TrainConfig
 from services.fast_planner.dataset import Frames
 from services.fast_planner.model import (
     OBJECT_MAP_CHANNELS,
+    SIGNAL_CLASSES,
     VELOCITY_SCALE_MPS,
     PlannerNet,
     PlannerOutput,
@@ -133,6 +134,8 @@ class Batch:
     """(B, 3) red light, stop sign, junction."""
     stop_line_m: torch.Tensor
     """(B,) NaN where none."""
+    signal: torch.Tensor
+    """(B,) int64 colour of the governing signal when its line is near (0: none)."""
     heat: torch.Tensor
     pos_batch: torch.Tensor
     pos_cell: torch.Tensor
@@ -163,6 +166,10 @@ class Tensors:
             )
         )
         self.stop_line = torch.from_numpy(a["stop_line_m"].astype(np.float32))
+        near = np.isfinite(a["stop_line_m"])
+        self.signal = torch.from_numpy(
+            np.where(near, a["signal_state"], 0).astype(np.int64)
+        )
         self.recovery = a["recovery"].astype(bool)
         self.objects = frames.objects
         t = object_targets(frames.objects, cfg)
@@ -193,6 +200,7 @@ class Tensors:
             waypoints=self.waypoints[ti],
             flags=self.flags[ti],
             stop_line_m=self.stop_line[ti],
+            signal=self.signal[ti],
             heat=self.heat[ti].float(),
             pos_batch=torch.from_numpy(pos_batch.astype(np.int64)),
             pos_cell=torch.from_numpy(self.pos_cell[sel]),
@@ -227,6 +235,7 @@ def losses(
         line_dist = F.l1_loss(pred, batch.stop_line_m[has_line] / m.stop_line_range_m)
     else:
         line_dist = out.state[:, 4].sum() * 0.0
+    signal = F.cross_entropy(out.state[:, 5 : 5 + SIGNAL_CLASSES], batch.signal)
     omap = out.object_map
     heat = _focal(omap[:, 0], batch.heat)
     if len(batch.pos_cell):
@@ -246,12 +255,14 @@ def losses(
         + cfg.flag_weight * flags
         + cfg.stop_line_weight * (line_near + 5.0 * line_dist)
         + cfg.object_weight * objects
+        + cfg.signal_weight * signal
     )
     return {
         "total": total,
         "waypoints": wp,
         "flags": flags,
         "stop_line": line_near + line_dist,
+        "signal": signal,
         "heat": heat,
         "box": reg,
         "class": cls,

@@ -15,6 +15,7 @@ from services.fast_planner.config import ModelConfig, TrainConfig
 from services.fast_planner.inference import fold_batch_norms
 from services.fast_planner.model import (
     OBJECT_MAP_CHANNELS,
+    SIGNAL_CLASSES,
     PlannerNet,
     decode_objects,
 )
@@ -26,7 +27,7 @@ def test_output_shapes(tiny: ModelConfig) -> None:
     net = PlannerNet(tiny)
     out = net(*random_inputs(3))
     assert out.waypoints.shape == (3, tiny.waypoints, 2)
-    assert out.state.shape == (3, 5)
+    assert out.state.shape == (3, 5 + SIGNAL_CLASSES)
     s = tiny.object_cells
     assert out.object_map.shape == (3, OBJECT_MAP_CHANNELS + tiny.object_classes, s, s)
 
@@ -62,6 +63,7 @@ def synthetic_batch(cfg: ModelConfig, n: int = 4) -> Batch:
         waypoints=torch.cumsum(torch.rand(n, cfg.waypoints, 2) * 3, dim=1),
         flags=torch.tensor(rng.integers(0, 2, (n, 3)), dtype=torch.float32),
         stop_line_m=torch.tensor([12.0, math.nan] * (n // 2), dtype=torch.float32),
+        signal=torch.tensor([3, 0] * (n // 2)),
         heat=torch.from_numpy(t.heat).float(),
         pos_batch=torch.from_numpy(np.repeat(np.arange(n), np.diff(t.pos_index))),
         pos_cell=torch.from_numpy(t.pos_cell[sel]),
@@ -77,7 +79,7 @@ def test_every_loss_falls_on_a_tiny_batch(tiny: ModelConfig) -> None:
     batch = synthetic_batch(tiny)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     first = None
-    for _ in range(40):
+    for _ in range(80):
         parts = losses(net(*batch.inputs()), batch, cfg)
         if first is None:
             first = {k: v.item() for k, v in parts.items()}
@@ -89,7 +91,7 @@ def test_every_loss_falls_on_a_tiny_batch(tiny: ModelConfig) -> None:
             k: v.item() for k, v in losses(net(*batch.inputs()), batch, cfg).items()
         }
     assert last["total"] < 0.5 * first["total"]
-    for name in ("waypoints", "flags", "heat", "box", "class"):
+    for name in ("waypoints", "flags", "heat", "box", "class", "signal"):
         assert last[name] < first[name], name
 
 

@@ -14,4 +14,5 @@ TINY = ModelConfig(
     decoder_layers=1,
     ffn=32,
     object_head_channels=8,
+    dropout=0.0,
 )
