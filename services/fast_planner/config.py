@@ -105,8 +105,9 @@ class TrainConfig(ServiceConfig):
     red_light_pos_weight: float = Field(
         default=2.0, gt=0.0, description="BCE weight of positive red-light frames"
     )
-    val_frames: int | None = Field(
-        default=None, ge=1, description="cap on validation frames (all when None)"
+    drop_recovery: bool = Field(
+        default=False,
+        description="leave the recovery frames out of training (for the ablation)",
     )
     model: ModelConfig = Field(default_factory=ModelConfig)
 

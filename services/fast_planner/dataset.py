@@ -272,6 +272,14 @@ class Frames:
     def __len__(self) -> int:
         return len(self.route)
 
+    def subset(self, idx: np.ndarray) -> Frames:
+        """The frames at ``idx``, in that order."""
+        return Frames(
+            {k: v[idx] for k, v in self.arrays.items()},
+            [self.objects[i] for i in idx],
+            self.route[idx],
+        )
+
 
 def load_frames(
     directory: Path | str,

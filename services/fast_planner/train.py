@@ -118,7 +118,10 @@ def _check_data(directory: Path, cfg: TrainConfig) -> dict:
 
 
 def _load(dirs: list[Path], split: str, cfg: TrainConfig) -> Tensors:
-    return Tensors(concat_frames([load_frames(d, split) for d in dirs]), cfg.model)
+    frames = concat_frames([load_frames(d, split) for d in dirs])
+    if split == "train" and cfg.drop_recovery:
+        frames = frames.subset(np.flatnonzero(frames.arrays["recovery"] == 0))
+    return Tensors(frames, cfg.model)
 
 
 def train(
@@ -260,6 +263,7 @@ def train(
         "metrics": {k: round(float(v), 4) for k, v in metrics.items()},
         "data": {k: v for k, v in info.items() if not k.startswith("towns")}
         | {"towns_val": info["towns_val"]},
+        "frames_used": {"train": len(train_set), "val": len(val_set)},
         "train_seconds": round(spent_s, 1),
         "epochs": len(history),
         "stopped_early": stopped_early,

@@ -68,7 +68,7 @@ def fake_frame(rng: np.random.Generator, tick: int) -> dict[str, np.ndarray]:
         "junction": np.uint8(1),
         "stop_line_m": np.float32(math.nan if tick % 3 else 12.5),
         "signal_state": np.uint8(3),
-        "recovery": np.uint8(0),
+        "recovery": np.uint8(tick % 4 == 3),
         "tick": np.int32(tick),
         "ego_pose": np.zeros(3, np.float32),
         "expert_control": np.array([0.1, 0.4, 0.0], np.float32),

@@ -62,6 +62,14 @@ def test_the_same_seed_gives_the_same_weights(
     assert a["model_id"].split("-")[1] == b["model_id"].split("-")[1]
 
 
+def test_the_recovery_ablation_leaves_recovery_frames_out(
+    data: Path, tmp_path: Path, tiny: ModelConfig
+) -> None:
+    report = train(data, tmp_path / "p.pt", cfg(tiny, epochs=1, drop_recovery=True))
+    # routes of 12 and 4 training frames, every 4th a recovery frame
+    assert report["frames_used"] == {"train": 12, "val": 6}
+
+
 def test_cli_reads_settings_and_names_bad_data(
     data: Path, tmp_path: Path, tiny: ModelConfig, capsys
 ) -> None:
