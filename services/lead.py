@@ -32,10 +32,27 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.fast_planner.train",
         "train the planner network on collected data (CPU)",
     ),
+    "arbiter": (
+        "services.arbiter.main",
+        "turn plans into controls; hand over to the LLM workers when stuck",
+    ),
+    "worker": (
+        "services.slow_llm.main",
+        "run an LLM worker of the slow system (rule-based or OpenAI-compatible)",
+    ),
     "eval": (
         "services.eval.main",
         "drive every route of a file and score it like Leaderboard 1.0",
     ),
+    "ablation": (
+        "services.eval.ablation",
+        "the paper's ablation: AD and LeAD on the same routes and seeds",
+    ),
+    "record": (
+        "services.viz.record_main",
+        "write a running stack's run to an MCAP file",
+    ),
+    "view": ("services.viz.view_main", "serve a running stack live to Foxglove"),
     "bench": (
         "services.eval.bench",
         "print this machine's performance figures as JSON",
