@@ -109,6 +109,16 @@ class TrainConfig(ServiceConfig):
         default=False,
         description="leave the recovery frames out of training (for the ablation)",
     )
+    init_checkpoint: Path | None = Field(
+        default=None,
+        description="start from these weights (a fine-tune); their config must "
+        "be this model's",
+    )
+    signal_focus: bool = Field(
+        default=False,
+        description="train on the frames approaching a signalised stop line "
+        "(within the label range) and as many other frames drawn at random",
+    )
     model: ModelConfig = Field(default_factory=ModelConfig)
 
 

@@ -28,7 +28,11 @@ from services.common.cli import add_logging_arguments, add_settings_arguments
 from services.common.config import load_config
 from services.common.errors import ConfigError
 from services.common.log import configure_logging, get_logger
-from services.fast_planner.checkpoint import save_checkpoint
+from services.fast_planner.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
 from services.fast_planner.config import TrainConfig
 from services.fast_planner.dataset import (
     DatasetError,
@@ -121,7 +125,35 @@ def _load(dirs: list[Path], split: str, cfg: TrainConfig) -> Tensors:
     frames = concat_frames([load_frames(d, split) for d in dirs])
     if split == "train" and cfg.drop_recovery:
         frames = frames.subset(np.flatnonzero(frames.arrays["recovery"] == 0))
+    if split == "train" and cfg.signal_focus:
+        frames = frames.subset(signal_focus_frames(frames.arrays, cfg.seed))
     return Tensors(frames, cfg.model)
+
+
+def signal_focus_frames(arrays: dict[str, np.ndarray], seed: int) -> np.ndarray:
+    """Indices of the frames approaching a signalised stop line, and as many
+    other frames drawn with ``seed`` (all of them when there are fewer), sorted.
+
+    A fine-tune on these sees red, yellow and green approaches about half
+    the time, without forgetting the rest of the driving.
+    """
+    near = np.isfinite(arrays["stop_line_m"]) & (arrays["signal_state"] > 0)
+    focus, other = np.flatnonzero(near), np.flatnonzero(~near)
+    rng = np.random.default_rng([seed, 7])
+    picked = rng.choice(other, size=min(len(other), len(focus)), replace=False)
+    return np.sort(np.concatenate([focus, picked]))
+
+
+def _initial_weights(net: PlannerNet, path: Path) -> None:
+    try:
+        init, _ = load_checkpoint(path)
+    except CheckpointError as exc:
+        raise ConfigError(f"init_checkpoint: {exc}") from exc
+    if init.cfg != net.cfg:
+        raise ConfigError(
+            f"init_checkpoint: {path}: its model config differs from this run's"
+        )
+    net.load_state_dict(init.state_dict())
 
 
 def train(
@@ -162,6 +194,8 @@ def train(
     )
     torch.manual_seed(cfg.seed)
     net = PlannerNet(cfg.model)
+    if cfg.init_checkpoint is not None:
+        _initial_weights(net, cfg.init_checkpoint)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = len(train_set) // cfg.batch_size
     if steps_per_epoch == 0:

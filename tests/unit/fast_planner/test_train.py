@@ -14,7 +14,7 @@ import yaml
 from services.common.errors import ConfigError
 from services.fast_planner.checkpoint import load_checkpoint
 from services.fast_planner.config import ModelConfig, TrainConfig
-from services.fast_planner.train import main, train
+from services.fast_planner.train import main, signal_focus_frames, train
 from services.fast_planner.training import open_loop_metrics
 from tests.unit.fast_planner.conftest import write_dataset
 
@@ -68,6 +68,48 @@ def test_the_recovery_ablation_leaves_recovery_frames_out(
     report = train(data, tmp_path / "p.pt", cfg(tiny, epochs=1, drop_recovery=True))
     # routes of 12 and 4 training frames, every 4th a recovery frame
     assert report["frames_used"] == {"train": 12, "val": 6}
+
+
+def test_signal_focus_keeps_signal_approaches_and_as_many_others() -> None:
+    line = np.array([np.nan, 5.0, 12.0, np.nan, 30.0, np.nan, np.nan, np.nan, 8.0])
+    state = np.array([3, 3, 0, 1, 2, 0, 0, 0, 1], np.uint8)
+    idx = signal_focus_frames({"stop_line_m": line, "signal_state": state}, seed=0)
+    near = {1, 4, 8}  # a stop line within range and a signal governing it
+    assert near <= set(idx.tolist()) and len(idx) == 6
+    assert np.all(np.diff(idx) > 0)
+    again = signal_focus_frames({"stop_line_m": line, "signal_state": state}, seed=0)
+    assert np.array_equal(idx, again)
+
+
+def test_a_fine_tune_starts_from_the_given_weights(
+    data: Path, tmp_path: Path, tiny: ModelConfig
+) -> None:
+    base = tmp_path / "base" / "p.pt"
+    train(data, base, cfg(tiny, epochs=1))
+    # a step too small to move the weights: they are the base run's
+    train(
+        data,
+        tmp_path / "ft" / "p.pt",
+        cfg(tiny, epochs=1, lr=1e-12, init_checkpoint=base),
+    )
+    base_net, _ = load_checkpoint(base)
+    tuned = dict(load_checkpoint(tmp_path / "ft" / "p.pt")[0].named_parameters())
+    for name, value in base_net.named_parameters():
+        assert torch.allclose(value, tuned[name], atol=1e-6), name
+    # routes of 12 and 4 training frames; every 3rd frame nears a signal
+    focus = train(
+        data, tmp_path / "f" / "p.pt", cfg(tiny, epochs=1, signal_focus=True)
+    )
+    assert focus["frames_used"]["train"] == 12
+    other = tiny.model_copy(update={"d_model": tiny.d_model * 2})
+    with pytest.raises(ConfigError, match="init_checkpoint"):
+        train(data, tmp_path / "x" / "p.pt", cfg(other, epochs=1, init_checkpoint=base))
+    with pytest.raises(ConfigError, match="checkpoint missing"):
+        train(
+            data,
+            tmp_path / "y" / "p.pt",
+            cfg(tiny, epochs=1, init_checkpoint=tmp_path / "none.pt"),
+        )
 
 
 def test_cli_reads_settings_and_names_bad_data(
