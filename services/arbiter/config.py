@@ -49,6 +49,12 @@ class FastSafetyConfig(ServiceConfig):
     plan_stop_speed_mps: float = Field(
         default=0.3, ge=0.0, description="a plan slower than this wants to stop"
     )
+    plan_start_speed_mps: float = Field(
+        default=0.8,
+        ge=0.0,
+        description="a standing car starts only for a plan at least this fast: "
+        "slower plans are a creep, and creeping when stuck is the slow system's job",
+    )
     min_object_score: float = Field(default=0.3, ge=0.0, le=1.0)
     clearance_m: float = Field(
         default=0.5, ge=0.0, description="lateral room kept to vehicles and props"

@@ -22,7 +22,8 @@ earlier rule is the one reported:
    (services.driving.kinematics.idm_accel), keeping ``idm_jam_m`` to a
    leader and ``static_jam_m`` (room to steer round) to a standing object.
 6. ``plan_speed`` / ``plan_stop`` — a PID on the plan's own speed (from the
-   spacing of its first waypoints): the IDM desired speed.
+   spacing of its first waypoints): the IDM desired speed. A standing car
+   starts only for a plan of at least ``plan_start_speed_mps`` (no creep).
 
 Lateral control is a PID on the bearing of a look-ahead point of the
 waypoints. There is no creeping when the car is stuck: getting unstuck is
@@ -68,6 +69,9 @@ HALF_LENGTH_M = EGO_LENGTH_M / 2
 
 STANDSTILL_SLACK_M = 2.0
 """Standing within this of the jam gap, the car stays put instead of creeping."""
+
+STANDING_MPS = 0.3
+"""Below this speed the car counts as standing (for starting and holding)."""
 
 LINE_GAIN_PER_S = 2.0
 """Gain of the speed law that stops the car at a line [1/s]."""
@@ -309,8 +313,16 @@ def idm_follow(scene: Scene) -> Constraint | None:
 
 
 def plan_speed(scene: Scene, speed_accel: float) -> Constraint:
-    """Track the plan's speed (``speed_accel`` is the speed PID's output)."""
-    if scene.plan_speed_mps < scene.cfg.plan_stop_speed_mps:
+    """Track the plan's speed (``speed_accel`` is the speed PID's output).
+
+    A plan slower than ``plan_stop_speed_mps`` stops the car; a standing car
+    stays put until the plan asks for at least ``plan_start_speed_mps``, so
+    a hesitant plan behind an obstacle does not inch the car up to it.
+    """
+    cfg = scene.cfg
+    standing = scene.speed_mps < STANDING_MPS
+    start = cfg.plan_start_speed_mps if standing else cfg.plan_stop_speed_mps
+    if scene.plan_speed_mps < max(start, cfg.plan_stop_speed_mps):
         return Constraint(Rule.PLAN_STOP, min(speed_accel, HOLD_ACCEL_MPS2 / 2))
     return Constraint(Rule.PLAN_SPEED, speed_accel)
 

@@ -192,6 +192,22 @@ def test_a_plan_that_stops_brakes_and_holds_without_an_obstacle_hold() -> None:
     assert results[-1].actuation.brake >= 0.6
 
 
+def test_a_standing_car_does_not_creep_for_a_hesitant_plan() -> None:
+    # a plan that inches forward (0.5 m/s) while the car stands: it stays put
+    road = StraightRoad(ego=Ego(v=0.0), plan_speed_mps=0.5)
+    results = drive(road, 10.0)
+    assert road.ego.x == pytest.approx(0.0, abs=0.05)
+    assert {r.rule for r in results} == {Rule.PLAN_STOP}
+    # a plan that really drives off starts it, and once moving it may go slow
+    road.plan_speed_mps = 4.0
+    drive(road, 3.0)
+    assert road.ego.v > 2.0
+    road.plan_speed_mps = 0.5
+    results = drive(road, 8.0)
+    assert road.ego.v == pytest.approx(0.5, abs=0.15)
+    assert results[-1].rule is Rule.PLAN_SPEED
+
+
 def test_garbage_rows_and_empty_waypoints_are_safe() -> None:
     road = StraightRoad(ego=Ego(v=5.0), plan_speed_mps=5.0)
     plan = road.plan()

@@ -97,9 +97,7 @@ def test_a_fine_tune_starts_from_the_given_weights(
     for name, value in base_net.named_parameters():
         assert torch.allclose(value, tuned[name], atol=1e-6), name
     # routes of 12 and 4 training frames; every 3rd frame nears a signal
-    focus = train(
-        data, tmp_path / "f" / "p.pt", cfg(tiny, epochs=1, signal_focus=True)
-    )
+    focus = train(data, tmp_path / "f" / "p.pt", cfg(tiny, epochs=1, signal_focus=True))
     assert focus["frames_used"]["train"] == 12
     other = tiny.model_copy(update={"d_model": tiny.d_model * 2})
     with pytest.raises(ConfigError, match="init_checkpoint"):
