@@ -1,0 +1,34 @@
+"""The checkpoint that ships in the repository: small, complete (config and
+metrics beside it) and what ``lead planner`` loads by default."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from services.eval.bench import sample_sensor_frame
+from services.fast_planner.checkpoint import config_path, load_checkpoint
+from services.fast_planner.config import DEFAULT_CHECKPOINT, PlannerConfig
+from services.fast_planner.inference import Planner
+
+MAX_BYTES = 20 * 1024 * 1024
+
+
+def test_the_shipped_checkpoint_is_small_and_its_metrics_are_its_own() -> None:
+    assert DEFAULT_CHECKPOINT.stat().st_size <= MAX_BYTES
+    assert config_path(DEFAULT_CHECKPOINT).is_file()
+    net, model_id = load_checkpoint(DEFAULT_CHECKPOINT)
+    report = json.loads((DEFAULT_CHECKPOINT.parent / "metrics.json").read_text())
+    assert report["model_id"] == model_id
+    assert report["settings"]["model"] == net.cfg.model_dump(mode="json")
+
+
+def test_the_default_planner_drives_from_the_shipped_checkpoint() -> None:
+    planner = Planner(PlannerConfig(threads=1))
+    frame = sample_sensor_frame(tick=3, sim_time_s=0.15)
+    a, b = planner.plan(frame), planner.plan(frame)
+    assert a.model_id == load_checkpoint(DEFAULT_CHECKPOINT)[1]
+    assert np.isfinite(a.waypoints_m).all() and a.waypoints_m.shape == (6, 2)
+    np.testing.assert_array_equal(a.waypoints_m, b.waypoints_m)
+    assert a.red_light_prob == b.red_light_prob
