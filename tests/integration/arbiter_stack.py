@@ -3,10 +3,11 @@ processes (``python -m tests.integration.arbiter_stack planner|worker ...``).
 
 - :class:`TruthPlanner` publishes a Plan for every tick, **derived from the
   privileged truth** (the expert's own path and speed, actors in the ego
-  frame, the signal and stop sign at the next entry). It stands in for
-  ``lead planner`` until the trained planner is in this tree; the tests
-  that use it say so. Like a planner trained without the edge cases, it
-  never passes a standing obstacle: it stops behind it.
+  frame, the signal and stop sign at the next entry). The handoff tests
+  use it instead of ``lead planner`` where they need exact detections of
+  a constructed scene; the tests that use it say so. Like a planner
+  trained without the edge cases, it never passes a standing obstacle: it
+  stops behind it.
 - :class:`ScriptedWorker` answers ``lead/v1/llm/worker/<id>`` after a set
   wall delay with the first offered decision of a preference list, and
   holds a liveliness token; a scripted slow backend, not a language model.
@@ -203,9 +204,12 @@ def start_stack(
     arbiter: list[str],
     workers: dict[str, float] | None = None,
     rule_workers: tuple[str, ...] = (),
+    planner: str = "truth",
 ) -> dict[str, Child]:
-    """sim, stand-in planner, arbiter and workers as processes: scripted
-    ones (id -> answer delay) and ``lead worker --backend rule`` ones."""
+    """sim, a planner, arbiter and workers as processes: scripted workers
+    (id -> answer delay) and ``lead worker --backend rule`` ones. ``planner``
+    is ``"lead"`` (``lead planner`` with the shipped checkpoint) or
+    ``"truth"`` (the :class:`TruthPlanner` stand-in)."""
     common = ["--connect", endpoint, "--run", run]
     started = {}
     for worker_id in rule_workers:
@@ -230,10 +234,19 @@ def start_stack(
     started["sim"] = group.start_lead(
         "sim", "sim", *common, "--set", "control_timeout_s=10"
     )
-    started["planner"] = group.start(
-        "planner",
-        [sys.executable, "-m", "tests.integration.arbiter_stack", "planner", *common],
-    )
+    if planner == "lead":
+        started["planner"] = group.start_lead("planner", "planner", *common)
+    else:
+        started["planner"] = group.start(
+            "planner",
+            [
+                sys.executable,
+                "-m",
+                "tests.integration.arbiter_stack",
+                "planner",
+                *common,
+            ],
+        )
     started["arbiter"] = group.start_lead(
         "arbiter", "arbiter", *arbiter, *common, "--set", "plan_wait_s=5"
     )

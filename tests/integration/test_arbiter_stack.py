@@ -1,10 +1,6 @@
 """The AD stack as separate processes over real Zenoh, in lockstep: the world
-service (``lead sim``), a planner and the arbiter (``lead arbiter --no-llm``).
-
-The planner here is the test stand-in of ``tests/integration/arbiter_stack.py``
-that derives its plans from the privileged truth, because the trained
-``lead planner`` is not in this tree yet; once it is, this test should start
-``lead planner`` instead (the arbiter only ever sees ``planner/plan``).
+service (``lead sim``), ``lead planner`` with the shipped checkpoint (sensor
+frames only) and the arbiter (``lead arbiter --no-llm``).
 """
 
 from __future__ import annotations
@@ -47,7 +43,7 @@ def test_sim_planner_and_arbiter_processes_complete_a_route_in_lockstep(
     router_endpoint: str, group: ProcessGroup
 ) -> None:
     run = "itad"
-    start_stack(group, router_endpoint, run, arbiter=["--no-llm"])
+    start_stack(group, router_endpoint, run, arbiter=["--no-llm"], planner="lead")
     bus = zenoh_peer(router_endpoint, run)
     try:
         states = bus.subscribe(ARBITER_STATE)
