@@ -52,8 +52,16 @@ class FastSafetyConfig(ServiceConfig):
     plan_start_speed_mps: float = Field(
         default=0.8,
         ge=0.0,
-        description="a standing car starts only for a plan at least this fast: "
-        "slower plans are a creep, and creeping when stuck is the slow system's job",
+        description="a standing car with an object close ahead (within hold_gap_m, "
+        "seen in the last obstacle_memory_s) starts only for a plan at least this "
+        "fast: slower plans are a creep, and creeping when stuck is the slow "
+        "system's job",
+    )
+    obstacle_memory_s: float = Field(
+        default=1.5,
+        ge=0.0,
+        description="an object held the car this recently still counts as there "
+        "(detections of a standing obstacle flicker)",
     )
     min_object_score: float = Field(default=0.3, ge=0.0, le=1.0)
     clearance_m: float = Field(

@@ -23,7 +23,8 @@ earlier rule is the one reported:
    leader and ``static_jam_m`` (room to steer round) to a standing object.
 6. ``plan_speed`` / ``plan_stop`` — a PID on the plan's own speed (from the
    spacing of its first waypoints): the IDM desired speed. A standing car
-   starts only for a plan of at least ``plan_start_speed_mps`` (no creep).
+   with an object close ahead starts only for a plan of at least
+   ``plan_start_speed_mps`` (no creeping up to it).
 
 Lateral control is a PID on the bearing of a look-ahead point of the
 waypoints. There is no creeping when the car is stuck: getting unstuck is
@@ -312,16 +313,20 @@ def idm_follow(scene: Scene) -> Constraint | None:
     return Constraint(Rule.IDM_FOLLOW, a, hit.detection)
 
 
-def plan_speed(scene: Scene, speed_accel: float) -> Constraint:
+def plan_speed(
+    scene: Scene, speed_accel: float, obstacle_ahead: bool = False
+) -> Constraint:
     """Track the plan's speed (``speed_accel`` is the speed PID's output).
 
-    A plan slower than ``plan_stop_speed_mps`` stops the car; a standing car
-    stays put until the plan asks for at least ``plan_start_speed_mps``, so
-    a hesitant plan behind an obstacle does not inch the car up to it.
+    A plan slower than ``plan_stop_speed_mps`` stops the car. A standing car
+    with an object close ahead (``obstacle_ahead``) stays put until the plan
+    asks for at least ``plan_start_speed_mps``, so a hesitant plan behind an
+    obstacle does not inch the car up to it.
     """
     cfg = scene.cfg
     standing = scene.speed_mps < STANDING_MPS
-    start = cfg.plan_start_speed_mps if standing else cfg.plan_stop_speed_mps
+    creep = standing and obstacle_ahead
+    start = cfg.plan_start_speed_mps if creep else cfg.plan_stop_speed_mps
     if scene.plan_speed_mps < max(start, cfg.plan_stop_speed_mps):
         return Constraint(Rule.PLAN_STOP, min(speed_accel, HOLD_ACCEL_MPS2 / 2))
     return Constraint(Rule.PLAN_SPEED, speed_accel)
@@ -346,6 +351,7 @@ class FastController:
         self.speed = SpeedTracker(c.longitudinal_pid)
         self.stop_memory = StopSignMemory()
         self._last_t: float | None = None
+        self._obstacle_seen_s: float | None = None
 
     def reset(self) -> None:
         """Forget everything (a new route)."""
@@ -353,6 +359,16 @@ class FastController:
         self.speed.reset()
         self.stop_memory = StopSignMemory()
         self._last_t = None
+        self._obstacle_seen_s = None
+
+    def _obstacle_ahead(self, scene: Scene) -> bool:
+        """An object within ``hold_gap_m`` on the path now, or within the
+        last ``obstacle_memory_s``."""
+        hit, cfg = scene.now, self.cfg
+        if hit is not None and hit.distance_m - HALF_LENGTH_M < cfg.hold_gap_m:
+            self._obstacle_seen_s = scene.sim_time_s
+        seen = self._obstacle_seen_s
+        return seen is not None and scene.sim_time_s - seen <= cfg.obstacle_memory_s
 
     def scene(self, plan: Plan, speed_mps: float, sim_time_s: float) -> Scene:
         """The rules' view of one plan."""
@@ -398,7 +414,11 @@ class FastController:
                 red_light(scene),
                 stop_sign(scene, self.stop_memory),
                 idm_follow(scene),
-                plan_speed(scene, self.speed.accel(scene.plan_speed_mps, v)),
+                plan_speed(
+                    scene,
+                    self.speed.accel(scene.plan_speed_mps, v),
+                    self._obstacle_ahead(scene),
+                ),
             )
             if c is not None
         ]

@@ -11,6 +11,7 @@ import pytest
 from schemas.common import ActorKind
 from services.arbiter.config import FastSafetyConfig
 from services.arbiter.safety import FastController, FastResult, Rule
+from services.driving.kinematics import EGO_LENGTH_M
 from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad
 
 CFG = FastSafetyConfig()
@@ -192,17 +193,27 @@ def test_a_plan_that_stops_brakes_and_holds_without_an_obstacle_hold() -> None:
     assert results[-1].actuation.brake >= 0.6
 
 
-def test_a_standing_car_does_not_creep_for_a_hesitant_plan() -> None:
-    # a plan that inches forward (0.5 m/s) while the car stands: it stays put
-    road = StraightRoad(ego=Ego(v=0.0), plan_speed_mps=0.5)
-    results = drive(road, 10.0)
+def test_a_standing_car_does_not_creep_up_to_an_obstacle_for_a_hesitant_plan() -> None:
+    # stopped 12 m behind a standing car; the plan inches forward (0.5 m/s) and
+    # the detection flickers (seen every third tick): the car stays put
+    parked = Body(14.0 + EGO_LENGTH_M, 0.0, 0.0, 0.0)
+    road = StraightRoad(ego=Ego(v=0.0), bodies=[parked], plan_speed_mps=0.5)
+    ctl = FastController(CFG)
+    for k in range(200):
+        plan = road.plan()
+        if k % 3:
+            plan = plan.model_copy(update={"objects": plan.objects[:0]})
+        road.step(ctl.step(plan, road.ego.v, road.t).actuation)
     assert road.ego.x == pytest.approx(0.0, abs=0.05)
-    assert {r.rule for r in results} == {Rule.PLAN_STOP}
-    # a plan that really drives off starts it, and once moving it may go slow
+    # a plan that really drives off starts it (up to the IDM gap)
     road.plan_speed_mps = 4.0
     drive(road, 3.0)
-    assert road.ego.v > 2.0
-    road.plan_speed_mps = 0.5
+    assert road.ego.x > 1.0
+
+
+def test_without_an_obstacle_ahead_a_slow_plan_moves_the_car() -> None:
+    # e.g. after a stop sign, where the plan may start off slowly
+    road = StraightRoad(ego=Ego(v=0.0), plan_speed_mps=0.5)
     results = drive(road, 8.0)
     assert road.ego.v == pytest.approx(0.5, abs=0.15)
     assert results[-1].rule is Rule.PLAN_SPEED
