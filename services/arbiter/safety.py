@@ -24,7 +24,9 @@ earlier rule is the one reported:
 6. ``plan_speed`` / ``plan_stop`` — a PID on the plan's own speed (from the
    spacing of its first waypoints): the IDM desired speed. A plan that
    stands with no light or sign to obey holds the car like an obstacle, so a
-   stalled planner reaches the slow system too.
+   stalled planner reaches the slow system too. A standing car
+   with an object close ahead starts only for a plan of at least
+   ``plan_start_speed_mps`` (no creeping up to it).
 
 Lateral control is a PID on the bearing of a look-ahead point of the
 waypoints. There is no creeping when the car is stuck: getting unstuck is
@@ -70,6 +72,9 @@ HALF_LENGTH_M = EGO_LENGTH_M / 2
 
 STANDSTILL_SLACK_M = 2.0
 """Standing within this of the jam gap, the car stays put instead of creeping."""
+
+STANDING_MPS = 0.3
+"""Below this speed the car counts as standing (for starting and holding)."""
 
 LINE_GAIN_PER_S = 2.0
 """Gain of the speed law that stops the car at a line [1/s]."""
@@ -313,9 +318,21 @@ def idm_follow(scene: Scene) -> Constraint | None:
     return Constraint(Rule.IDM_FOLLOW, a, hit.detection)
 
 
-def plan_speed(scene: Scene, speed_accel: float) -> Constraint:
-    """Track the plan's speed (``speed_accel`` is the speed PID's output)."""
-    if scene.plan_speed_mps < scene.cfg.plan_stop_speed_mps:
+def plan_speed(
+    scene: Scene, speed_accel: float, obstacle_ahead: bool = False
+) -> Constraint:
+    """Track the plan's speed (``speed_accel`` is the speed PID's output).
+
+    A plan slower than ``plan_stop_speed_mps`` stops the car. A standing car
+    with an object close ahead (``obstacle_ahead``) stays put until the plan
+    asks for at least ``plan_start_speed_mps``, so a hesitant plan behind an
+    obstacle does not inch the car up to it.
+    """
+    cfg = scene.cfg
+    standing = scene.speed_mps < STANDING_MPS
+    creep = standing and obstacle_ahead
+    start = cfg.plan_start_speed_mps if creep else cfg.plan_stop_speed_mps
+    if scene.plan_speed_mps < max(start, cfg.plan_stop_speed_mps):
         return Constraint(Rule.PLAN_STOP, min(speed_accel, HOLD_ACCEL_MPS2 / 2))
     return Constraint(Rule.PLAN_SPEED, speed_accel)
 
@@ -339,6 +356,7 @@ class FastController:
         self.speed = SpeedTracker(c.longitudinal_pid)
         self.stop_memory = StopSignMemory()
         self._last_t: float | None = None
+        self._obstacle_seen_s: float | None = None
 
     def reset(self) -> None:
         """Forget everything (a new route)."""
@@ -346,6 +364,16 @@ class FastController:
         self.speed.reset()
         self.stop_memory = StopSignMemory()
         self._last_t = None
+        self._obstacle_seen_s = None
+
+    def _obstacle_ahead(self, scene: Scene) -> bool:
+        """An object within ``hold_gap_m`` on the path now, or within the
+        last ``obstacle_memory_s``."""
+        hit, cfg = scene.now, self.cfg
+        if hit is not None and hit.distance_m - HALF_LENGTH_M < cfg.hold_gap_m:
+            self._obstacle_seen_s = scene.sim_time_s
+        seen = self._obstacle_seen_s
+        return seen is not None and scene.sim_time_s - seen <= cfg.obstacle_memory_s
 
     def scene(self, plan: Plan, speed_mps: float, sim_time_s: float) -> Scene:
         """The rules' view of one plan."""
@@ -391,7 +419,11 @@ class FastController:
                 red_light(scene),
                 stop_sign(scene, self.stop_memory),
                 idm_follow(scene),
-                plan_speed(scene, self.speed.accel(scene.plan_speed_mps, v)),
+                plan_speed(
+                    scene,
+                    self.speed.accel(scene.plan_speed_mps, v),
+                    self._obstacle_ahead(scene),
+                ),
             )
             if c is not None
         ]
