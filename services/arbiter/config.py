@@ -165,6 +165,14 @@ class HandoffConfig(ServiceConfig):
             "planner: the planner's waypoints may see a red its light head misses"
         ),
     )
+    signal_stall_s: float = Field(
+        default=90.0,
+        gt=0.0,
+        description=(
+            "... for at most this long (longer than any red phase of the towns' "
+            "signal cycles); standing longer, the planner has stalled"
+        ),
+    )
 
     stale_plan_s: float = Field(
         default=0.2, gt=0.0, description="no fresh plan for this long: SAFE_STOP"

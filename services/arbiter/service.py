@@ -64,6 +64,7 @@ from services.arbiter.modes import (
     Effect,
     HandoffInputs,
     HandoffState,
+    SignalWait,
     SlowStatus,
     next_mode,
 )
@@ -156,6 +157,7 @@ class ArbiterService:
         self.fast = FastController(self.cfg.fast)
         self.slow = SlowController(self.cfg.slow, self.cfg.fast)
         self.pose = PoseFilter(self.cfg.gnss_gain)
+        self.signal_wait = SignalWait()
         self.progress = RouteProgress()
         self.handoff = HandoffState()
         self.route: _Route | None = None
@@ -231,11 +233,14 @@ class ArbiterService:
         if held and plan is not None:
             route.memory.observe(t, np.asarray(plan.objects), pose)
         answer = self._answer_due(frame, fast)
-        at_signal = (
+        at_signal = self.signal_wait.update(
             fast is not None
             and fast.rule is Rule.PLAN_STOP
+            and frame.speed_mps < cfg.handoff.held_speed_mps
             and route.town is not None
-            and self._signal_near(route.town, pose)
+            and self._signal_near(route.town, pose),
+            dt,
+            cfg.handoff.signal_stall_s,
         )
         inputs = HandoffInputs(
             sim_time_s=t,
@@ -277,6 +282,7 @@ class ArbiterService:
         self.slow.stop()
         self.pose.reset()
         self.progress.reset()
+        self.signal_wait = SignalWait()
         self.handoff = HandoffState()
         self.plan = None
         self.slow_status, self.slow_reason = None, ""

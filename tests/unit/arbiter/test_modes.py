@@ -14,6 +14,7 @@ from services.arbiter.modes import (
     Effect,
     HandoffInputs,
     HandoffState,
+    SignalWait,
     SlowStatus,
     next_mode,
 )
@@ -343,3 +344,11 @@ def test_safe_stop_forgets_the_stop_timer() -> None:
     s = replace(HandoffState(), mode=Mode.PROTECTIVE_STOP, stop_timer_s=7.0)
     t = next_mode(s, inputs(**HELD, plan_age_s=1.0), CFG)
     assert t.mode is Mode.SAFE_STOP and t.state.stop_timer_s == 0.0
+
+
+def test_a_standing_plan_at_a_signal_waits_for_the_light_only_so_long() -> None:
+    wait = SignalWait()
+    assert all(wait.update(True, 0.05, 90.0) for _ in range(1800))  # 90 s
+    assert not wait.update(True, 0.05, 90.0)  # standing longer: stalled
+    assert not wait.update(False, 0.05, 90.0)  # moved on: the clock restarts
+    assert wait.update(True, 0.05, 90.0)
