@@ -97,6 +97,9 @@ class ExpertConfig:
     """Bumper gap kept when stopped behind something [m]."""
     static_jam_m: float = 8.0
     """Bumper gap kept behind a static blocker, room to steer around it [m]."""
+    head_on_jam_m: float = 10.0
+    """Bumper gap kept to a vehicle facing it in its path (an oncoming car
+    met while passing); it brakes for the closing speed of both [m]."""
     comfort_accel_mps2: float = 2.5
     comfort_decel_mps2: float = 3.5
     corridor_margin_m: float = 0.3
@@ -402,6 +405,10 @@ class Expert:
                 if self._waited_s > cfg.creep_after_s
                 else cfg.static_jam_m
             )
+        elif math.isfinite(gap) and self._faces_ego(truth, blocker, static_ids):
+            jam = cfg.head_on_jam_m
+            lead_v = min(hit.speed_along_mps, 0.0)
+            reason = f"facing {blocker}"
         if stop_gap < gap:
             gap, lead_v, jam, reason = stop_gap, 0.0, 0.5, why
         acc = float(
@@ -493,6 +500,21 @@ class Expert:
             cover_excess_m=cover,
         )
         return Footprints.join(now, along, straight)
+
+    @staticmethod
+    def _faces_ego(truth: WorldTruth, actor: int, static_ids: set[int]) -> bool:
+        """Whether vehicle ``actor`` (not a static one) heads against the ego."""
+        if actor in static_ids or actor < 0:
+            return False
+        ids = np.asarray(truth.actor_ids)
+        found = np.flatnonzero(ids == actor)
+        if len(found) == 0:
+            return False
+        k = int(found[0])
+        if truth.actor_kinds[k] != int(ActorKind.VEHICLE):
+            return False
+        yaw = float(truth.actor_states[k][2])
+        return math.cos(yaw - truth.ego.yaw_rad) < -0.5
 
     def _pedestrian_near(self, truth: WorldTruth, samples: np.ndarray) -> bool:
         kinds = np.asarray(truth.actor_kinds)

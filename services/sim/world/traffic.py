@@ -121,6 +121,17 @@ class TrafficConfig:
     head_on_m: float = 30.0
     head_on_rad: float = math.radians(120.0)
     """A car facing the ego within ``head_on_m`` this far off its heading faces it."""
+    head_on_gap_m: float = 18.0
+    """Bumper gap a car keeps at a standstill to a vehicle facing it in its
+    lane (the ego passing an obstacle through it): it stops well before, so
+    the other can finish its pass or pull back [m]."""
+    head_on_respawn_s: float = 8.0
+    """A car and the ego standing face to face in its lane this long (it
+    came too close to stop early): the car leaves, as a driver would back
+    off to let the other through [s]."""
+    head_on_look_m: float = 66.0
+    """How far ahead along its path a car looks for the ego facing it [m]
+    (further than for leaders: the gap closes at both speeds)."""
 
 
 @dataclass(frozen=True)
@@ -468,6 +479,7 @@ class Traffic:
         gap = hits.q_m - self.length[drive] / 2
         lead_v = np.maximum(hits.speed_along_mps, 0.0)
         self.blocker[drive] = hits.owner
+        head_gap, head_v = self._head_on_ahead(drive, pts, heads, half_w, inputs)
         # speed target: lane limit, curves ahead, overrides
         factor = self.v_factor[drive]
         v0 = look_ahead_speed(
@@ -505,6 +517,21 @@ class Traffic:
             v - lead_v,
             idm.with_jam(np.where(use_stop, cfg.stop_line_jam_m, idm.jam_m)),
         )
+        facing = np.isfinite(head_gap)
+        if facing.any():
+            # a vehicle coming at it (or standing) in its lane: brake for the
+            # closing speed and stop a generous gap before it
+            f = np.flatnonzero(facing)
+            acc_f = idm_accel(
+                v[f],
+                v0[f],
+                head_gap[f],
+                v[f] - head_v[f],
+                self.idm(drive[f]).with_jam(cfg.head_on_gap_m),
+            )
+            binding = acc_f < acc[f]
+            acc[f] = np.minimum(acc[f], acc_f)
+            self.blocker[drive[f[binding & (head_gap[f] < gap[f] + 1.0)]]] = EGO_ID
         forced = ~np.isnan(self.accel_override[drive])
         acc = np.where(forced, self.accel_override[drive], acc)
         self.accel[drive] = acc
@@ -554,6 +581,57 @@ class Traffic:
         self._advance_lanes(drive)
         self._lane_changes(drive, dt, inputs.occupancy)
         self._bookkeeping(drive, dt)
+
+    def _head_on_ahead(
+        self,
+        drive: np.ndarray,
+        pts: np.ndarray,
+        heads: np.ndarray,
+        half_w: np.ndarray,
+        inputs: TrafficInputs,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Bumper gap from each car to the ego where the ego stands or
+        drives against it in its path, and the ego's speed along that path
+        (negative: coming closer); inf where it does not.
+
+        The ego is looked for further than leaders are (the gap closes at
+        both speeds), and standing too: only the ego's heading tells a car
+        borrowing this lane from one waiting across it.
+        """
+        cfg = self.cfg
+        gap = np.full(len(drive), np.inf)
+        speed = np.zeros(len(drive))
+        feet = inputs.feet
+        mine = feet.owner == EGO_ID
+        if feet.time_s is not None:
+            mine &= feet.time_s == 0
+        if not mine.any():
+            return gap, speed
+        ego = inputs.ego
+        centres, radii = feet.centres[mine], feet.radii[mine]
+        dx, dy = ego.x_m - self.x[drive], ego.y_m - self.y[drive]
+        fwd = dx * np.cos(self.yaw[drive]) + dy * np.sin(self.yaw[drive])
+        facing = np.cos(ego.yaw_rad - self.yaw[drive]) < 0.0
+        near = np.flatnonzero(
+            (np.hypot(dx, dy) < cfg.head_on_look_m + 5.0) & (fwd > 0.0) & facing
+        )
+        if len(near) == 0:
+            return gap, speed
+        look = cfg.head_on_look_m >= SAMPLE_Q_M
+        p = pts[near][:, look]  # (m, K, 2)
+        d2 = ((p[:, :, None, :] - centres[None, None, :, :]) ** 2).sum(axis=-1)
+        reach = half_w[near][:, None, None] + radii[None, None, :]
+        inside = (d2 < reach * reach).any(axis=2)  # (m, K)
+        k = np.argmax(inside, axis=1)
+        h = heads[near][:, look][np.arange(len(near)), k]
+        against = inside.any(axis=1) & (
+            np.cos(ego.yaw_rad - h) < math.cos(cfg.head_on_rad)
+        )
+        rows, k, h = near[against], k[against], h[against]
+        q_ego = SAMPLE_Q_M[look][k] - float(radii.max())
+        gap[rows] = np.maximum(q_ego - self.length[drive[rows]] / 2, 0.0)
+        speed[rows] = ego.speed_mps * np.cos(ego.yaw_rad - h)
+        return gap, speed
 
     def _junction_gates(
         self,
@@ -783,11 +861,18 @@ class Traffic:
         # such a car leaves the road (a background one comes back elsewhere)
         for i in drive[self.static_wait_s[drive] > cfg.static_wait_respawn_s]:
             self._respawn(int(i))
-        for i in drive[self.still_s[drive] > cfg.junction_stuck_respawn_s]:
+        for i in drive[self.still_s[drive] > cfg.head_on_respawn_s]:
             i = int(i)
             if self.mode[i] == VehicleMode.FREE:
                 continue
-            if self.blocker[i] == EGO_ID and self._head_on(i):
+            if (
+                self.blocker[i] == EGO_ID
+                and self._head_on(i)
+                and (
+                    ego.speed_mps < 0.1
+                    or self.still_s[i] > cfg.junction_stuck_respawn_s
+                )
+            ):
                 # deadlock breaker: it faced the ego in its lane too long
                 self._respawn(i)
                 continue
