@@ -377,9 +377,10 @@ def may_enter(
                 return Decision(False, f"{occ.key} about to cross on {other}", occ.key)
         for pred in town.lanes[other].predecessors:
             # front of the queue first: nobody overtakes a car standing ahead
-            # of it, so those behind one that waits cannot arrive yet
+            # of it, so those behind one that waits (or behind me, in my own
+            # lane, whether or not I am listed there) cannot arrive yet
             for occ in sorted(occupancy.get(pred, ()), key=lambda o: -o.s):
-                if occ.key == me.key:
+                if occ.key == me.key or (pred == me.lane and occ.s < me.s):
                     break
                 if occ.next_lane == other and _claims(
                     town,

@@ -104,6 +104,7 @@ def test_a_left_turner_yields_to_oncoming_straight_traffic_on_green() -> None:
         other
         for conflict in junction.conflicts_of(left)
         if conns[(other := conflict.other(left))].turn is TurnKind.STRAIGHT
+        and _approach(town, other) != _approach(town, left)
         and math.isclose(
             town.signal_groups[
                 town.signal_of_lane[_approach(town, other)]
@@ -223,3 +224,32 @@ def test_a_major_road_car_held_long_by_its_exit_claims_nothing() -> None:
         assert not may_enter(town, minor, b, 0.5, states, occupancy, RULES).go
         return
     pytest.fail("no major/minor conflict found")
+
+
+@pytest.mark.parametrize("ego_listed", [True, False])
+def test_a_car_queued_behind_me_in_my_lane_never_holds_me(ego_listed: bool) -> None:
+    """Two connectors leave my approach and cross: the car behind me heading
+    for the other one cannot get there before me, granted or not (the
+    expert does not list itself in the occupancy it asks about)."""
+    town = load_town("town02")
+    pair = next(
+        (c.lane_a, c.lane_b)
+        for j in town.junctions
+        for c in j.conflicts
+        if _approach(town, c.lane_a) == _approach(town, c.lane_b)
+    )
+    mine, theirs = pair
+    states = _green_for(town, [_approach(town, mine)])
+    me = _at(town, EGO_ID, mine, 0.5, 0.0)
+    behind = _at(town, 600, theirs, 8.0, 0.0, granted=True)
+    occupancy: dict = {}
+    if ego_listed:
+        add_occupant(occupancy, town, me)
+    add_occupant(occupancy, town, behind)
+    assert may_enter(town, me, mine, 0.5, states, occupancy, RULES).go
+    # the same car ahead of me does hold me
+    ahead = _at(town, 600, theirs, 0.2, 0.0, granted=True)
+    me_back = _at(town, EGO_ID, mine, 8.0, 0.0)
+    occupancy = {}
+    add_occupant(occupancy, town, ahead)
+    assert not may_enter(town, me_back, mine, 8.0, states, occupancy, RULES).go
