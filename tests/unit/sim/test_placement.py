@@ -4,7 +4,6 @@ towns and procedural ones, and the world builds a possible situation there."""
 from __future__ import annotations
 
 import itertools
-import math
 
 import numpy as np
 import pytest
@@ -162,6 +161,53 @@ def test_every_spot_satisfies_its_rule(name: str, seed: int | None) -> None:
     assert placed > skipped
 
 
+MANY_TOWNS = [
+    *TOWNS,
+    ("procedural", 2024),
+    ("procedural", 31337),
+    ("procedural", 55555),
+]
+"""The named towns and six procedural ones."""
+
+
+@pytest.fixture(scope="module")
+def many_routes() -> list[tuple[Town, list]]:
+    out = []
+    for name, seed in MANY_TOWNS:
+        town = load_town(name, seed)
+        out.append((town, [r for _, r in random_routes(town, name, seed, 6)]))
+    return out
+
+
+@pytest.mark.parametrize("kind", list(T), ids=[k.value for k in T])
+def test_each_type_alone_gets_a_valid_spot_in_every_kind_of_town(
+    kind: ScenarioType, many_routes: list[tuple[Town, list]]
+) -> None:
+    """Asked for anywhere on many routes of many towns, each type lands on
+    a spot its rule allows or is skipped with a reason; road types always
+    find one, junction types wherever the route has their junction."""
+    rng = np.random.default_rng(7)
+    placed = asked = 0
+    for town, routes in many_routes:
+        for route in routes:
+            asked += 1
+            requested = float(rng.uniform(0.0, route.length_m))
+            (spot,) = place_scenarios(town, route, [(kind, {}, requested)])
+            if isinstance(spot, NoSpot):
+                assert kind in JUNCTION_TYPES
+                assert spot.reason
+                continue
+            placed += 1
+            assert spot.trigger_m >= 5.0 and spot.anchor_m < route.length_m
+            assert spot.requested_m == requested
+            if kind in JUNCTION_TYPES:
+                check_junction_spot(town, kind, spot)
+            else:
+                check_road_spot(town, route, kind, spot)
+    assert asked >= 60
+    assert placed >= (asked // 4 if kind in JUNCTION_TYPES else asked - 2)
+
+
 def test_a_valid_request_stays_where_it_is_and_an_invalid_one_moves_least() -> None:
     town = load_town("town01")
     route = plan_route(
@@ -253,4 +299,3 @@ def test_the_world_builds_each_road_situation_where_it_can_be_resolved(
                 ]
                 assert lane.left_id in lanes  # it is heading past the blocker
     assert built >= 4
-    assert math.isfinite(built)

@@ -76,3 +76,16 @@ def test_cli_writes_a_route_file_that_validates(tmp_path: Path, capsys) -> None:
 
 def test_any_route_of_a_set_is_made_alone(routes) -> None:
     assert random_route(7, 4) == routes[4]
+
+
+def test_cli_narrows_traffic_and_scenario_counts(tmp_path: Path) -> None:
+    out = tmp_path / "heavy.yaml"
+    args = ["random", "--count", "4", "--seed", "12", "--out", str(out)]
+    assert main([*args, "--vehicles", "30,70", "--scenarios", "2,3"]) == 0
+    loaded = load_routes(out).routes
+    assert all(30 <= r.traffic.vehicles <= 70 for r in loaded)
+    assert all(2 <= len(r.scenarios) <= 3 for r in loaded)
+    with pytest.raises(SystemExit):
+        main([*args, "--vehicles", "70,30"])
+    with pytest.raises(SystemExit):
+        main([*args, "--scenarios", "two"])
