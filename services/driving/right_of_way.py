@@ -17,9 +17,11 @@ Who goes first (:func:`has_priority`): a red-light runner before anyone
 (it will not yield); at signals, a car its light lets through before a
 left turner crossing its path; at all-way stops, whoever stopped first; at
 minor-stop, priority and merge junctions, the major road before the minor
-ones. A driver holding a grant keeps it, and everyone yields to it; one
-with priority that has long stood without a grant (held by its exit, say)
-claims nothing, so the others are not held by it in turn.
+ones, until a minor-road driver has waited long: then the next major-road
+driver that can still stop lets it in. A driver holding a grant keeps it,
+and everyone yields to it; one with priority that has long stood without a
+grant (held by its exit, say) claims nothing, so the others are not held
+by it in turn.
 
 Both sides of every encounter evaluate the same functions on the same
 plain values (:class:`Occupant` per lane), so an NPC and the expert can
@@ -89,6 +91,10 @@ class RightOfWayConfig:
     stale_claim_s: float = 5.0
     """A driver with priority that has stood this long without a grant is
     held by something else (its exit, a pedestrian): it claims nothing."""
+    courtesy_after_s: float = 20.0
+    """A minor-road driver that has stood at the junction this long is let
+    in: a major-road driver that can still stop before the junction gives
+    way to it (without this, a busy major road shuts a minor one for good)."""
 
 
 STOP_SPEED_MPS = 0.05
@@ -277,9 +283,23 @@ def has_priority(
     major = junction.major_roads
     if not major:
         return False
-    return (
-        town.lanes[other.lane].road_id in major
-        and town.lanes[me.lane].road_id not in major
+    if (
+        town.lanes[other.lane].road_id not in major
+        or town.lanes[me.lane].road_id in major
+    ):
+        return False
+    # courtesy: a long wait on the minor road is ended by the next major
+    # road driver that can still stop comfortably
+    return not (
+        me.standing_s > cfg.courtesy_after_s
+        and not other.granted
+        and not town.lanes[other.lane].is_connector
+        and can_stop(
+            distance_to_stop_line(town, other.lane, other.s, other.length),
+            other.v,
+            cfg.stop_decel_mps2,
+            cfg.stop_margin_m,
+        )
     )
 
 

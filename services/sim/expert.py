@@ -551,9 +551,12 @@ class Expert:
         return approach, conn, float(entry - self.path_s[i])
 
     def _track_standing(self, truth: WorldTruth, dt: float) -> None:
-        """How long each vehicle has stood still (stale priority claims)."""
+        """How long each vehicle, and the ego, has stood still (stale
+        priority claims, a long wait on a minor road)."""
         still = np.asarray(truth.actor_states)[:, 3] < 0.1
         ids = np.asarray(truth.actor_ids)[still].tolist()
+        if truth.ego.speed_mps < 0.1:
+            ids.append(EGO_ID)
         self.standing = {aid: self.standing.get(aid, 0.0) + dt for aid in ids}
 
     def _track_stop_arrivals(self, truth: WorldTruth) -> None:
@@ -668,6 +671,7 @@ class Expert:
             ego.length_m,
             next_lane=conn,
             stopped_at_s=self.stopped_at.get(approach, math.nan),
+            standing_s=self.standing.get(EGO_ID, 0.0),
         )
         decision = may_enter(
             town,

@@ -253,3 +253,52 @@ def test_a_car_queued_behind_me_in_my_lane_never_holds_me(ego_listed: bool) -> N
     occupancy = {}
     add_occupant(occupancy, town, ahead)
     assert not may_enter(town, me_back, mine, 8.0, states, occupancy, RULES).go
+
+
+def test_a_long_wait_on_the_minor_road_is_ended_by_a_major_car_that_can_stop() -> None:
+    """Courtesy: after a long wait at a minor-stop junction the next major
+    road car that can still stop lets the minor-road driver in; one too
+    close to stop keeps its priority, and a short wait changes nothing."""
+    town = load_town("town06")
+    junction = next(
+        j for j in town.junctions if j.control is JunctionControl.MINOR_STOP
+    )
+    states = np.zeros(0, dtype=np.uint8)
+    pair = next(
+        (a, b)
+        for a, b in _conflicting_pairs(town)
+        if town.lanes[a].junction_id == junction.id
+        and town.lanes[_approach(town, a)].road_id in junction.major_roads
+        and town.lanes[_approach(town, b)].road_id not in junction.major_roads
+    )
+    major_conn, minor_conn = pair
+    far = _at(town, 700, major_conn, 40.0, 10.0)
+    near = _at(town, 700, major_conn, 8.0, 10.0)
+    waited = RULES.courtesy_after_s + 1.0
+
+    def minor(standing_s: float) -> Occupant:
+        return _at(
+            town, EGO_ID, minor_conn, 0.5, 0.0, stopped_at_s=0.0, standing_s=standing_s
+        )
+
+    assert has_priority(town, far, major_conn, minor(3.0), minor_conn, states, RULES)
+    assert not has_priority(
+        town, far, major_conn, minor(waited), minor_conn, states, RULES
+    )
+    assert has_priority(
+        town, near, major_conn, minor(waited), minor_conn, states, RULES
+    )
+    # neither ever goes first over the other
+    assert not has_priority(
+        town, minor(waited), minor_conn, far, major_conn, states, RULES
+    )
+    for car, go in ((far, True), (near, False)):
+        occupancy: dict = {}
+        add_occupant(occupancy, town, car)
+        decision = may_enter(
+            town, minor(waited), minor_conn, 0.5, states, occupancy, RULES
+        )
+        assert decision.go is go
+    occupancy = {}
+    add_occupant(occupancy, town, far)
+    assert not may_enter(town, minor(3.0), minor_conn, 0.5, states, occupancy, RULES).go
