@@ -253,13 +253,10 @@ def has_priority(
         return True
     junction = town.junctions[town.lanes[my_conn].junction_id]
     control = junction.control
-    if (
-        control is not JunctionControl.ALL_WAY_STOP
-        and other.standing_s > cfg.stale_claim_s
-        and not other.granted
-    ):
-        return False
+    stale = other.standing_s > cfg.stale_claim_s and not other.granted
     if control is JunctionControl.SIGNAL:
+        if stale:
+            return False
         group = town.signal_of_lane.get(other.lane)
         if group is None:
             return False
@@ -283,20 +280,29 @@ def has_priority(
     major = junction.major_roads
     if not major:
         return False
-    if (
-        town.lanes[other.lane].road_id not in major
-        or town.lanes[me.lane].road_id in major
-    ):
-        return False
-    # courtesy: a long wait on the minor road is ended by the next major
-    # road driver that can still stop comfortably
-    return not (
-        me.standing_s > cfg.courtesy_after_s
-        and not other.granted
-        and not town.lanes[other.lane].is_connector
+    other_major = town.lanes[other.lane].road_id in major
+    me_major = town.lanes[me.lane].road_id in major
+    if other_major and not me_major:
+        return not stale and not _courtesy(town, me, other, cfg)
+    if me_major and not other_major:
+        # a minor-road driver stands while it waits: no stale claim
+        return _courtesy(town, other, me, cfg)
+    return False
+
+
+def _courtesy(
+    town: Town, minor: Occupant, major: Occupant, cfg: RightOfWayConfig
+) -> bool:
+    """Whether ``major`` lets ``minor`` in: the minor-road driver has stood
+    long, and the major-road one is still on its approach, holds no grant
+    and can still stop before the junction."""
+    return (
+        minor.standing_s > cfg.courtesy_after_s
+        and not major.granted
+        and not town.lanes[major.lane].is_connector
         and can_stop(
-            distance_to_stop_line(town, other.lane, other.s, other.length),
-            other.v,
+            distance_to_stop_line(town, major.lane, major.s, major.length),
+            major.v,
             cfg.stop_decel_mps2,
             cfg.stop_margin_m,
         )

@@ -255,7 +255,8 @@ class Expert:
         """How long it has stood behind a static blocker without a pass."""
         self._last_t: float | None = None
         self.standing: dict[int, float] = {}
-        """Actor id -> how long it has stood still."""
+        """Actor id -> how long it has stood still (the ego: waited on its lane)."""
+        self._wait_lane = -1
         self.route_key = (truth.route_id, tuple(lanes))
 
     def _locate(self, x: float, y: float) -> None:
@@ -555,9 +556,16 @@ class Expert:
         priority claims, a long wait on a minor road)."""
         still = np.asarray(truth.actor_states)[:, 3] < 0.1
         ids = np.asarray(truth.actor_ids)[still].tolist()
-        if truth.ego.speed_mps < 0.1:
-            ids.append(EGO_ID)
+        ego_wait = self.standing.get(EGO_ID, 0.0)
         self.standing = {aid: self.standing.get(aid, 0.0) + dt for aid in ids}
+        # its own wait counts as the world counts it: on its lane, edging
+        # up to the line included, kept while it pulls away there
+        lane = int(self.path_lane[self.idx])
+        if lane != self._wait_lane:
+            self._wait_lane, ego_wait = lane, 0.0
+        if truth.ego.speed_mps < self.cfg.right_of_way.standing_mps:
+            ego_wait += dt
+        self.standing[EGO_ID] = ego_wait
 
     def _track_stop_arrivals(self, truth: WorldTruth) -> None:
         """Note when each vehicle stops at a stop sign (all-way stop order),

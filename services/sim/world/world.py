@@ -198,7 +198,8 @@ class World:
         self._ego_stopped_at = math.nan
         """When the ego stopped at the stop line of its lane (NaN: not yet)."""
         self._ego_still_s = 0.0
-        """How long the ego has stood still."""
+        """How long the ego has waited on its lane (see _ego_waiting)."""
+        self._ego_wait_lane = -1
         self._locate_ego()
         self.scenarios: list[Scenario] = [
             build_scenario(s, i) for i, s in enumerate(spec.scenarios)
@@ -610,8 +611,8 @@ class World:
         self._actors_now = None
         dt = self.dt
         self._apply_control(control)
-        self._ego_still_s = self._ego_still_s + dt if self.ego.v < 0.1 else 0.0
         self._locate_ego()
+        self._ego_waiting()
         for scenario in self.scenarios:
             if not scenario.fired and self.progress_m >= scenario.trigger_m:
                 scenario.fired = True
@@ -680,6 +681,16 @@ class World:
         self._score(contacts)
         self._prev_pose = (self.ego.x, self.ego.y, self.ego.yaw)
         return self.events
+
+    def _ego_waiting(self) -> None:
+        """Count how long the ego has waited on its lane: slower than
+        standing speed (edging up to the line is waiting too), and kept
+        while it pulls away on that lane, so a driver let in after a long
+        wait does not lose its turn by starting."""
+        if self.ego_lane != self._ego_wait_lane:
+            self._ego_wait_lane, self._ego_still_s = self.ego_lane, 0.0
+        if self.ego.v < self.config.traffic.right_of_way.standing_mps:
+            self._ego_still_s += self.dt
 
     def _apply_control(self, control: Control) -> None:
         e, p, dt = self.ego, EgoParams, self.dt

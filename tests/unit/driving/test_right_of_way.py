@@ -256,8 +256,8 @@ def test_a_car_queued_behind_me_in_my_lane_never_holds_me(ego_listed: bool) -> N
 
 
 def test_a_long_wait_on_the_minor_road_is_ended_by_a_major_car_that_can_stop() -> None:
-    """Courtesy: after a long wait at a minor-stop junction the next major
-    road car that can still stop lets the minor-road driver in; one too
+    """Courtesy: after a long wait at a minor-stop junction the minor-road
+    driver goes before the next major road car that can still stop; one too
     close to stop keeps its priority, and a short wait changes nothing."""
     town = load_town("town06")
     junction = next(
@@ -288,10 +288,18 @@ def test_a_long_wait_on_the_minor_road_is_ended_by_a_major_car_that_can_stop() -
     assert has_priority(
         town, near, major_conn, minor(waited), minor_conn, states, RULES
     )
-    # neither ever goes first over the other
+    # the long-waiting driver now goes first over the far car, and only it
+    assert has_priority(town, minor(waited), minor_conn, far, major_conn, states, RULES)
     assert not has_priority(
-        town, minor(waited), minor_conn, far, major_conn, states, RULES
+        town, minor(waited), minor_conn, near, major_conn, states, RULES
     )
+    assert not has_priority(
+        town, minor(3.0), minor_conn, far, major_conn, states, RULES
+    )
+    # the far car asking to enter sees it claim the junction and waits
+    occupancy = {}
+    add_occupant(occupancy, town, minor(waited))
+    assert not may_enter(town, far, major_conn, 40.0, states, occupancy, RULES).go
     for car, go in ((far, True), (near, False)):
         occupancy: dict = {}
         add_occupant(occupancy, town, car)

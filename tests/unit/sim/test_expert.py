@@ -7,7 +7,7 @@ import numpy as np
 
 from schemas.common import ActorFlag, VehicleMode
 from schemas.route import RouteSpec, TrafficSpec
-from schemas.sim import SignalState
+from schemas.sim import SignalState, TurnKind
 from services.driving import map_codec
 from services.sim import adapters
 from services.sim.expert import Expert
@@ -292,3 +292,65 @@ def test_clears_a_cone_on_the_inside_of_a_tight_turn() -> None:
     drive(world, expert, 30.0)
     assert world.ego_lane == world.route.lane_ids[-1]
     assert not _collisions(world)
+
+
+def _minor_road_left_into_a_stream(courtesy_after_s: float | None, seconds: float):
+    """town06: the ego turns left from the minor road at b1's minor-stop
+    junction while cars come along the major road from both sides every
+    2.5 s, too close for a left turn ever to fit between them."""
+    from dataclasses import replace
+
+    from services.driving.right_of_way import RightOfWayConfig
+    from services.sim.expert import ExpertConfig
+    from services.sim.world.traffic import TrafficConfig
+    from services.sim.world.world import WorldConfig
+
+    rules = RightOfWayConfig()
+    if courtesy_after_s is not None:
+        rules = replace(rules, courtesy_after_s=courtesy_after_s)
+    spec = RouteSpec(
+        id="town06-minor-left",
+        town="town06",
+        path=["b2", "b1", "c1"],
+        start_frac=0.6,
+        end_frac=0.4,
+        traffic=NO_TRAFFIC,
+    )
+    world = World(
+        spec, seed=0, config=WorldConfig(traffic=TrafficConfig(right_of_way=rules))
+    )
+    expert_rules = replace(rules, stop_wait_s=ExpertConfig().right_of_way.stop_wait_s)
+    expert = Expert(
+        map_codec.town_from_map(map_codec.map_data(world.town)),
+        ExpertConfig(right_of_way=expert_rules),
+    )
+    town = world.town
+    junction = next(j for j in town.junctions if j.node == "b1")
+    streams = []
+    for conn in junction.connectors:
+        lane = town.lanes[conn]
+        approach = town.lanes[lane.predecessors[0]]
+        if lane.turn is TurnKind.STRAIGHT and approach.road_id in junction.major_roads:
+            streams.append((approach.id, conn, lane.successors[0]))
+    assert len(streams) == 2
+    exit_lane = world.route.lane_ids[-1]
+    through_at = None
+    for k in range(int(seconds / world.dt)):
+        if k % int(2.5 / world.dt) == 0:
+            for approach, conn, out in streams:
+                car = world.spawn_vehicle(approach, 5.0, v=9.0)
+                world.traffic.set_route(world.traffic.slot_of(car), [conn, out])
+        world.step(expert.act(adapters.world_truth(world, world.truth())))
+        if through_at is None and world.ego_lane == exit_lane:
+            through_at = world.t
+    return world, through_at
+
+
+def test_gets_out_of_a_minor_road_into_a_busy_major_road_after_a_bounded_wait() -> None:
+    world, through_at = _minor_road_left_into_a_stream(None, 60.0)
+    assert through_at is not None and through_at < 55.0
+    assert not _collisions(world)
+    assert not infractions(world)
+    # without the courtesy of the major road it would still stand there
+    world, through_at = _minor_road_left_into_a_stream(1e9, 60.0)
+    assert through_at is None
