@@ -611,27 +611,18 @@ def _random_main(argv: list[str]) -> int:
         help="comma-separated scenario types to leave out",
     )
     defaults = RandomRouteSettings()
-    parser.add_argument(
-        "--vehicles",
-        type=_int_range,
-        default=defaults.vehicles,
-        metavar="LO,HI",
-        help="range of NPC vehicles per route (default %(default)s)",
-    )
-    parser.add_argument(
-        "--pedestrians",
-        type=_int_range,
-        default=defaults.pedestrians,
-        metavar="LO,HI",
-        help="range of pedestrians per route (default %(default)s)",
-    )
-    parser.add_argument(
-        "--scenarios",
-        type=_int_range,
-        default=defaults.scenarios,
-        metavar="LO,HI",
-        help="range of scenarios per route (default %(default)s)",
-    )
+    for name, what in (
+        ("vehicles", "NPC vehicles"),
+        ("pedestrians", "pedestrians"),
+        ("scenarios", "scenarios"),
+    ):
+        parser.add_argument(
+            f"--{name}",
+            type=_int_range,
+            default=getattr(defaults, name),
+            metavar="LO,HI",
+            help=f"range of {what} per route (default %(default)s)",
+        )
     args = parser.parse_args(argv)
     try:
         towns = [t for t in args.towns.split(",") if t]

@@ -3,15 +3,19 @@ of way, car following and passing a blocker."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from schemas.common import ActorFlag, VehicleMode
 from schemas.route import RouteSpec, TrafficSpec
 from schemas.sim import SignalState, TurnKind
 from services.driving import map_codec
+from services.driving.right_of_way import RightOfWayConfig
 from services.sim import adapters
-from services.sim.expert import Expert
-from services.sim.world.world import World
+from services.sim.expert import Expert, ExpertConfig
+from services.sim.world.traffic import TrafficConfig
+from services.sim.world.world import World, WorldConfig
 
 NO_TRAFFIC = TrafficSpec(vehicles=0, pedestrians=0, parked=0)
 
@@ -298,13 +302,6 @@ def _minor_road_left_into_a_stream(courtesy_after_s: float | None, seconds: floa
     """town06: the ego turns left from the minor road at b1's minor-stop
     junction while cars come along the major road from both sides every
     2.5 s, too close for a left turn ever to fit between them."""
-    from dataclasses import replace
-
-    from services.driving.right_of_way import RightOfWayConfig
-    from services.sim.expert import ExpertConfig
-    from services.sim.world.traffic import TrafficConfig
-    from services.sim.world.world import WorldConfig
-
     rules = RightOfWayConfig()
     if courtesy_after_s is not None:
         rules = replace(rules, courtesy_after_s=courtesy_after_s)
