@@ -24,6 +24,8 @@ import numpy as np
 from schemas.common import ActorFlag, VehicleMode
 from schemas.route import ScenarioSpec, ScenarioType
 from schemas.sim import ActorKind, TurnKind
+from services.driving.control import STOP_DECEL_MPS2, can_stop
+from services.driving.kinematics import EGO_LENGTH_M
 from services.driving.road import Town
 from services.driving.route import PlannedRoute
 from services.sim.world.pedestrians import Walker
@@ -290,14 +292,23 @@ class OccludedPedestrian(Scenario):
 
 
 class CyclistAfterTurn(Scenario):
-    """LB 4: after the ego turns at a junction, a cyclist crosses the exit road."""
+    """LB 4: after the ego turns at a junction, a cyclist crosses the exit road.
+
+    The cyclist waits at the kerb and sets off so that it reaches the ego's
+    lane just before the ego would, judged tick by tick from the ego's
+    actual progress and speed: only while the ego can still stop before
+    the crossing. Once the ego is too close for that, the cyclist lets it
+    pass and crosses behind it (no rider pulls out into the side of a car).
+    """
 
     kind = ScenarioType.CYCLIST_AFTER_TURN
+    stop_margin_m = 2.0
+    """Room the ego must still have to stop before the crossing when the
+    cyclist sets off [m]."""
 
     def trigger(self, world: ScenarioHost) -> None:
         assert self.spot is not None
-        exit_d = self.spot.exit_m
-        d = exit_d + self.p("past_junction_m", 10.0)
+        d = self.spot.exit_m + self.p("past_junction_m", 10.0)
         lane_id, s = self._lane_spot(world, d)
         lane = world.town.lanes[lane_id]
         h = lane.heading_at(s)
@@ -307,11 +318,29 @@ class CyclistAfterTurn(Scenario):
         start = base + right * (lane.width_m / 2 + 2.5)
         end = start - right * (span + 2.0)
         speed = self.p("speed_mps", 4.5)
-        eta_ego = max(d - world.progress_m, 1.0) / max(world.ego_speed_mps, 3.0)
-        delay = max(eta_ego - (span / 2) / speed - 0.5, 0.0)
-        world.spawn_walker_scripted(
-            np.array([start, end]), speed, world.t + delay, kind=ActorKind.BICYCLE
+        self.crossing_m = d
+        # it sets off when the ego is this far (in time) from the crossing
+        self.lead_s = (span / 2) / speed + 0.5
+        self.cyclist = world.spawn_walker_scripted(
+            np.array([start, end]), speed, math.inf, kind=ActorKind.BICYCLE
         )
+        self.update(world)
+
+    def update(self, world: ScenarioHost) -> None:
+        ahead = self.crossing_m - world.progress_m
+        if ahead < -EGO_LENGTH_M:
+            self._set_off(world)  # the ego has passed: cross behind it
+            return
+        v = world.ego_speed_mps
+        if max(ahead, 0.0) / max(v, 3.0) > self.lead_s:
+            return
+        front = ahead - EGO_LENGTH_M / 2
+        if can_stop(front, v, STOP_DECEL_MPS2, self.stop_margin_m):
+            self._set_off(world)
+
+    def _set_off(self, world: ScenarioHost) -> None:
+        self.cyclist.start_s = world.t
+        self.done = True
 
 
 class SlowLeadVehicle(Scenario):

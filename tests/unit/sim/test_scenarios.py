@@ -15,6 +15,7 @@ import pytest
 from schemas.common import ActorFlag
 from schemas.route import RouteSpec, ScenarioSpec, ScenarioType, TrafficSpec
 from schemas.sim import ActorKind, SignalState
+from services.driving.control import STOP_DECEL_MPS2
 from services.driving.geometry import wrap_angle
 from services.sim.world.world import TruthState, World
 from tests.unit.sim.test_world import blind
@@ -189,6 +190,42 @@ def test_cyclist_crosses_the_exit_road_after_a_turn() -> None:
     s, offset = exit_lane.centre.project(*r.after.states[bikes[0], :2])
     assert s < 30.0  # just past the junction
     assert r.after.states[bikes[0], 3] > 0.0 or abs(offset) > exit_lane.width_m / 2
+
+
+@pytest.mark.parametrize("speed_mps", [4.0, 7.0, 13.0])
+def test_the_cyclist_sets_off_only_while_the_ego_can_stop_before_it(
+    speed_mps: float,
+) -> None:
+    """Judged from the ego's actual progress and speed: ahead of an ego that
+    can still stop, behind one that no longer could (never into its side)."""
+    town, path, start, end = RIGHT_TURN
+    spec = RouteSpec(
+        id="cyclist-timing",
+        town=town,
+        path=path,
+        start_frac=start,
+        end_frac=end,
+        traffic=NO_TRAFFIC,
+        scenarios=[ScenarioSpec(type=T.CYCLIST_AFTER_TURN, trigger_m=40.0)],
+    )
+    world = World(spec, seed=0)
+    (scenario,) = world.scenarios
+    set_off = None
+    while world.ended is None and world.t < 60.0 and set_off is None:
+        world.step(blind(world, speed_mps=speed_mps))
+        bikes = [w for w in world.peds.walkers if w.kind is ActorKind.BICYCLE]
+        if bikes and bikes[0].v > 0.0:
+            set_off = (scenario.crossing_m - world.progress_m, world.ego.v)
+    assert set_off is not None
+    ahead_m, v = set_off
+    stop_m = v * v / (2 * STOP_DECEL_MPS2) + world.ego.length / 2
+    if speed_mps < 10.0:
+        assert stop_m < ahead_m < 4.0 * speed_mps  # ahead of it, in good time
+    else:
+        assert ahead_m < -world.ego.length  # behind it
+    assert not [
+        i for i in world.scorer.infractions if str(i.kind).startswith("collisions")
+    ]
 
 
 def test_slow_lead_vehicle_drives_at_a_third_of_the_limit() -> None:
