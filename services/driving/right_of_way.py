@@ -17,9 +17,11 @@ Who goes first (:func:`has_priority`): a red-light runner before anyone
 (it will not yield); at signals, a car its light lets through before a
 left turner crossing its path; at all-way stops, whoever stopped first; at
 minor-stop, priority and merge junctions, the major road before the minor
-ones. A driver holding a grant keeps it, and everyone yields to it; one
-with priority that has long stood without a grant (held by its exit, say)
-claims nothing, so the others are not held by it in turn.
+ones, until a minor-road driver has waited long: then the next major-road
+driver that can still stop lets it in. A driver holding a grant keeps it,
+and everyone yields to it; one with priority that has long stood without a
+grant (held by its exit, say) claims nothing, so the others are not held
+by it in turn.
 
 Both sides of every encounter evaluate the same functions on the same
 plain values (:class:`Occupant` per lane), so an NPC and the expert can
@@ -89,6 +91,10 @@ class RightOfWayConfig:
     stale_claim_s: float = 5.0
     """A driver with priority that has stood this long without a grant is
     held by something else (its exit, a pedestrian): it claims nothing."""
+    courtesy_after_s: float = 20.0
+    """A minor-road driver that has stood at the junction this long is let
+    in: a major-road driver that can still stop before the junction gives
+    way to it (without this, a busy major road shuts a minor one for good)."""
 
 
 STOP_SPEED_MPS = 0.05
@@ -247,13 +253,10 @@ def has_priority(
         return True
     junction = town.junctions[town.lanes[my_conn].junction_id]
     control = junction.control
-    if (
-        control is not JunctionControl.ALL_WAY_STOP
-        and other.standing_s > cfg.stale_claim_s
-        and not other.granted
-    ):
-        return False
+    stale = other.standing_s > cfg.stale_claim_s and not other.granted
     if control is JunctionControl.SIGNAL:
+        if stale:
+            return False
         group = town.signal_of_lane.get(other.lane)
         if group is None:
             return False
@@ -277,9 +280,32 @@ def has_priority(
     major = junction.major_roads
     if not major:
         return False
+    other_major = town.lanes[other.lane].road_id in major
+    me_major = town.lanes[me.lane].road_id in major
+    if other_major and not me_major:
+        return not stale and not _courtesy(town, me, other, cfg)
+    if me_major and not other_major:
+        # a minor-road driver stands while it waits: no stale claim
+        return _courtesy(town, other, me, cfg)
+    return False
+
+
+def _courtesy(
+    town: Town, minor: Occupant, major: Occupant, cfg: RightOfWayConfig
+) -> bool:
+    """Whether ``major`` lets ``minor`` in: the minor-road driver has stood
+    long, and the major-road one is still on its approach, holds no grant
+    and can still stop before the junction."""
     return (
-        town.lanes[other.lane].road_id in major
-        and town.lanes[me.lane].road_id not in major
+        minor.standing_s > cfg.courtesy_after_s
+        and not major.granted
+        and not town.lanes[major.lane].is_connector
+        and can_stop(
+            distance_to_stop_line(town, major.lane, major.s, major.length),
+            major.v,
+            cfg.stop_decel_mps2,
+            cfg.stop_margin_m,
+        )
     )
 
 
@@ -377,9 +403,10 @@ def may_enter(
                 return Decision(False, f"{occ.key} about to cross on {other}", occ.key)
         for pred in town.lanes[other].predecessors:
             # front of the queue first: nobody overtakes a car standing ahead
-            # of it, so those behind one that waits cannot arrive yet
+            # of it, so those behind one that waits (or behind me, in my own
+            # lane, whether or not I am listed there) cannot arrive yet
             for occ in sorted(occupancy.get(pred, ()), key=lambda o: -o.s):
-                if occ.key == me.key:
+                if occ.key == me.key or (pred == me.lane and occ.s < me.s):
                     break
                 if occ.next_lane == other and _claims(
                     town,

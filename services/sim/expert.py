@@ -97,6 +97,9 @@ class ExpertConfig:
     """Bumper gap kept when stopped behind something [m]."""
     static_jam_m: float = 8.0
     """Bumper gap kept behind a static blocker, room to steer around it [m]."""
+    head_on_jam_m: float = 10.0
+    """Bumper gap kept to a vehicle facing it in its path (an oncoming car
+    met while passing); it brakes for the closing speed of both [m]."""
     comfort_accel_mps2: float = 2.5
     comfort_decel_mps2: float = 3.5
     corridor_margin_m: float = 0.3
@@ -252,7 +255,8 @@ class Expert:
         """How long it has stood behind a static blocker without a pass."""
         self._last_t: float | None = None
         self.standing: dict[int, float] = {}
-        """Actor id -> how long it has stood still."""
+        """Actor id -> how long it has stood still (the ego: waited on its lane)."""
+        self._wait_lane = -1
         self.route_key = (truth.route_id, tuple(lanes))
 
     def _locate(self, x: float, y: float) -> None:
@@ -402,6 +406,10 @@ class Expert:
                 if self._waited_s > cfg.creep_after_s
                 else cfg.static_jam_m
             )
+        elif math.isfinite(gap) and self._faces_ego(truth, blocker, static_ids):
+            jam = cfg.head_on_jam_m
+            lead_v = min(hit.speed_along_mps, 0.0)
+            reason = f"facing {blocker}"
         if stop_gap < gap:
             gap, lead_v, jam, reason = stop_gap, 0.0, 0.5, why
         acc = float(
@@ -494,6 +502,21 @@ class Expert:
         )
         return Footprints.join(now, along, straight)
 
+    @staticmethod
+    def _faces_ego(truth: WorldTruth, actor: int, static_ids: set[int]) -> bool:
+        """Whether vehicle ``actor`` (not a static one) heads against the ego."""
+        if actor in static_ids or actor < 0:
+            return False
+        ids = np.asarray(truth.actor_ids)
+        found = np.flatnonzero(ids == actor)
+        if len(found) == 0:
+            return False
+        k = int(found[0])
+        if truth.actor_kinds[k] != int(ActorKind.VEHICLE):
+            return False
+        yaw = float(truth.actor_states[k][2])
+        return math.cos(yaw - truth.ego.yaw_rad) < -0.5
+
     def _pedestrian_near(self, truth: WorldTruth, samples: np.ndarray) -> bool:
         kinds = np.asarray(truth.actor_kinds)
         peds = np.asarray(truth.actor_states)[kinds == int(ActorKind.PEDESTRIAN)]
@@ -529,10 +552,20 @@ class Expert:
         return approach, conn, float(entry - self.path_s[i])
 
     def _track_standing(self, truth: WorldTruth, dt: float) -> None:
-        """How long each vehicle has stood still (stale priority claims)."""
+        """How long each vehicle, and the ego, has stood still (stale
+        priority claims, a long wait on a minor road)."""
         still = np.asarray(truth.actor_states)[:, 3] < 0.1
         ids = np.asarray(truth.actor_ids)[still].tolist()
+        ego_wait = self.standing.get(EGO_ID, 0.0)
         self.standing = {aid: self.standing.get(aid, 0.0) + dt for aid in ids}
+        # its own wait counts as the world counts it: on its lane, edging
+        # up to the line included, kept while it pulls away there
+        lane = int(self.path_lane[self.idx])
+        if lane != self._wait_lane:
+            self._wait_lane, ego_wait = lane, 0.0
+        if truth.ego.speed_mps < self.cfg.right_of_way.standing_mps:
+            ego_wait += dt
+        self.standing[EGO_ID] = ego_wait
 
     def _track_stop_arrivals(self, truth: WorldTruth) -> None:
         """Note when each vehicle stops at a stop sign (all-way stop order),
@@ -646,6 +679,7 @@ class Expert:
             ego.length_m,
             next_lane=conn,
             stopped_at_s=self.stopped_at.get(approach, math.nan),
+            standing_s=self.standing.get(EGO_ID, 0.0),
         )
         decision = may_enter(
             town,

@@ -104,6 +104,7 @@ def test_a_left_turner_yields_to_oncoming_straight_traffic_on_green() -> None:
         other
         for conflict in junction.conflicts_of(left)
         if conns[(other := conflict.other(left))].turn is TurnKind.STRAIGHT
+        and _approach(town, other) != _approach(town, left)
         and math.isclose(
             town.signal_groups[
                 town.signal_of_lane[_approach(town, other)]
@@ -223,3 +224,89 @@ def test_a_major_road_car_held_long_by_its_exit_claims_nothing() -> None:
         assert not may_enter(town, minor, b, 0.5, states, occupancy, RULES).go
         return
     pytest.fail("no major/minor conflict found")
+
+
+@pytest.mark.parametrize("ego_listed", [True, False])
+def test_a_car_queued_behind_me_in_my_lane_never_holds_me(ego_listed: bool) -> None:
+    """Two connectors leave my approach and cross: the car behind me heading
+    for the other one cannot get there before me, granted or not (the
+    expert does not list itself in the occupancy it asks about)."""
+    town = load_town("town02")
+    pair = next(
+        (c.lane_a, c.lane_b)
+        for j in town.junctions
+        for c in j.conflicts
+        if _approach(town, c.lane_a) == _approach(town, c.lane_b)
+    )
+    mine, theirs = pair
+    states = _green_for(town, [_approach(town, mine)])
+    me = _at(town, EGO_ID, mine, 0.5, 0.0)
+    behind = _at(town, 600, theirs, 8.0, 0.0, granted=True)
+    occupancy: dict = {}
+    if ego_listed:
+        add_occupant(occupancy, town, me)
+    add_occupant(occupancy, town, behind)
+    assert may_enter(town, me, mine, 0.5, states, occupancy, RULES).go
+    # the same car ahead of me does hold me
+    ahead = _at(town, 600, theirs, 0.2, 0.0, granted=True)
+    me_back = _at(town, EGO_ID, mine, 8.0, 0.0)
+    occupancy = {}
+    add_occupant(occupancy, town, ahead)
+    assert not may_enter(town, me_back, mine, 8.0, states, occupancy, RULES).go
+
+
+def test_a_long_wait_on_the_minor_road_is_ended_by_a_major_car_that_can_stop() -> None:
+    """Courtesy: after a long wait at a minor-stop junction the minor-road
+    driver goes before the next major road car that can still stop; one too
+    close to stop keeps its priority, and a short wait changes nothing."""
+    town = load_town("town06")
+    junction = next(
+        j for j in town.junctions if j.control is JunctionControl.MINOR_STOP
+    )
+    states = np.zeros(0, dtype=np.uint8)
+    pair = next(
+        (a, b)
+        for a, b in _conflicting_pairs(town)
+        if town.lanes[a].junction_id == junction.id
+        and town.lanes[_approach(town, a)].road_id in junction.major_roads
+        and town.lanes[_approach(town, b)].road_id not in junction.major_roads
+    )
+    major_conn, minor_conn = pair
+    far = _at(town, 700, major_conn, 40.0, 10.0)
+    near = _at(town, 700, major_conn, 8.0, 10.0)
+    waited = RULES.courtesy_after_s + 1.0
+
+    def minor(standing_s: float) -> Occupant:
+        return _at(
+            town, EGO_ID, minor_conn, 0.5, 0.0, stopped_at_s=0.0, standing_s=standing_s
+        )
+
+    assert has_priority(town, far, major_conn, minor(3.0), minor_conn, states, RULES)
+    assert not has_priority(
+        town, far, major_conn, minor(waited), minor_conn, states, RULES
+    )
+    assert has_priority(
+        town, near, major_conn, minor(waited), minor_conn, states, RULES
+    )
+    # the long-waiting driver now goes first over the far car, and only it
+    assert has_priority(town, minor(waited), minor_conn, far, major_conn, states, RULES)
+    assert not has_priority(
+        town, minor(waited), minor_conn, near, major_conn, states, RULES
+    )
+    assert not has_priority(
+        town, minor(3.0), minor_conn, far, major_conn, states, RULES
+    )
+    # the far car asking to enter sees it claim the junction and waits
+    occupancy = {}
+    add_occupant(occupancy, town, minor(waited))
+    assert not may_enter(town, far, major_conn, 40.0, states, occupancy, RULES).go
+    for car, go in ((far, True), (near, False)):
+        occupancy: dict = {}
+        add_occupant(occupancy, town, car)
+        decision = may_enter(
+            town, minor(waited), minor_conn, 0.5, states, occupancy, RULES
+        )
+        assert decision.go is go
+    occupancy = {}
+    add_occupant(occupancy, town, far)
+    assert not may_enter(town, minor(3.0), minor_conn, 0.5, states, occupancy, RULES).go
