@@ -275,20 +275,8 @@ def predict_along_lanes(
     h = np.asarray(horizons_s, dtype=np.float64)
     on, s_on = table.along(lane, s, path, speed[:, None] * h[None, :])  # (n, H)
     p, yaw = table.pose(on.reshape(-1), s_on.reshape(-1))
-
-    def rep(a: np.ndarray) -> np.ndarray:  # row-major (vehicle, horizon)
-        return np.repeat(a, len(h))
-
-    return footprints(
-        rep(ids),
-        p[:, 0],
-        p[:, 1],
-        yaw,
-        rep(speed),
-        rep(length),
-        rep(width),
-        time_s=np.tile(h, n),
-        cover_excess_m=cover_excess_m,
+    return _predicted(
+        ids, p[:, 0], p[:, 1], yaw, speed, length, width, h, cover_excess_m
     )
 
 
@@ -312,6 +300,25 @@ def predict_straight(
     dist = speed[:, None] * h[None, :]
     px = (x[:, None] + np.cos(yaw)[:, None] * dist).reshape(-1)
     py = (y[:, None] + np.sin(yaw)[:, None] * dist).reshape(-1)
+    return _predicted(
+        ids, px, py, np.repeat(yaw, len(h)), speed, length, width, h, cover_excess_m
+    )
+
+
+def _predicted(
+    ids: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
+    pyaw: np.ndarray,
+    speed: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    h: np.ndarray,
+    cover_excess_m: float | None,
+) -> Footprints:
+    """Footprints of ``n`` actors at ``len(h)`` horizons each: poses ``px``,
+    ``py``, ``pyaw`` row-major (actor, horizon); the per-actor values are
+    repeated alongside."""
 
     def rep(a: np.ndarray) -> np.ndarray:
         return np.repeat(a, len(h))
@@ -320,11 +327,11 @@ def predict_straight(
         rep(ids),
         px,
         py,
-        rep(yaw),
+        pyaw,
         rep(speed),
         rep(length),
         rep(width),
-        time_s=np.tile(h, n),
+        time_s=np.tile(h, len(ids)),
         cover_excess_m=cover_excess_m,
     )
 
