@@ -76,26 +76,33 @@ LAMP_RANGE_M = 60.0
 
 @dataclass
 class Scene:
-    """Edges the rays can hit: (S, 4) segments with colour and a static flag."""
+    """Edges the rays can hit: (S, 4) segments with colour and a static flag.
+
+    ``sides`` > 0 says the segments come as closed convex polygons of that
+    many edges each, in order (footprints are boxes); then edges that face
+    away from a viewpoint can be dropped before casting (:meth:`facing`).
+    """
 
     segments: np.ndarray
     colours: np.ndarray
     static: np.ndarray
+    sides: int = 0
 
     @staticmethod
     def boxes(corners: np.ndarray, colours: np.ndarray, static: bool) -> Scene:
-        """Edges of (N, 4, 2) polygons (each with one colour)."""
+        """Edges of (N, K, 2) convex polygons (each with one colour)."""
         if len(corners) == 0:
             return Scene(
                 np.zeros((0, 4), np.float32),
                 np.zeros((0, 3), np.float32),
                 np.zeros(0, bool),
+                int(corners.shape[1]) if corners.ndim == 3 else 0,
             )
         a = corners
         b = np.roll(corners, -1, axis=1)
         seg = np.concatenate((a, b), axis=-1).reshape(-1, 4).astype(np.float32)
         col = np.repeat(np.asarray(colours, np.float32), corners.shape[1], axis=0)
-        return Scene(seg, col, np.full(len(seg), static))
+        return Scene(seg, col, np.full(len(seg), static), int(corners.shape[1]))
 
     @staticmethod
     def join(*parts: Scene) -> Scene:
@@ -105,11 +112,43 @@ class Scene:
                 np.zeros((0, 3), np.float32),
                 np.zeros(0, bool),
             )
+        sides = {p.sides for p in parts}
         return Scene(
             np.concatenate([p.segments for p in parts]),
             np.concatenate([p.colours for p in parts]),
             np.concatenate([p.static for p in parts]),
+            sides.pop() if len(sides) == 1 else 0,
         )
+
+    def select(self, keep: np.ndarray) -> Scene:
+        """The segments where ``keep`` holds (polygons stay whole if ``keep``
+        is constant over each)."""
+        return Scene(
+            self.segments[keep], self.colours[keep], self.static[keep], self.sides
+        )
+
+    def facing(self, x: float, y: float) -> Scene:
+        """Without the polygon edges that face away from (x, y).
+
+        A ray from outside a convex polygon enters it through an edge that
+        faces the ray's origin, so the first hit along every ray is the same
+        with the other edges gone (about half of them). A polygon that holds
+        the viewpoint keeps all its edges.
+        """
+        k = self.sides
+        if k == 0 or len(self.segments) == 0:
+            return self
+        seg = self.segments.reshape(-1, k, 4)
+        ax, ay = seg[:, :, 0], seg[:, :, 1]
+        ex, ey = seg[:, :, 2] - ax, seg[:, :, 3] - ay
+        cx = ax.mean(axis=1, keepdims=True)
+        cy = ay.mean(axis=1, keepdims=True)
+        view = ex * (np.float32(y) - ay) - ey * (np.float32(x) - ax)
+        inner = ex * (cy - ay) - ey * (cx - ax)
+        front = view * inner < 0.0
+        front |= ~front.any(axis=1, keepdims=True)
+        keep = front.reshape(-1)
+        return Scene(self.segments[keep], self.colours[keep], self.static[keep])
 
 
 @dataclass
@@ -205,8 +244,8 @@ class SensorRig:
         """Hit points of one sweep, world frame (H, 2)."""
         spec = self.spec
         angles = self.ray_angles + yaw
-        near = self.near_scene(scene, x, y, spec.lidar_range_m).segments
-        dist, idx, _ = cast(np.array([x, y]), angles, near, spec.lidar_range_m)
+        near = self.near_scene(scene, x, y, spec.lidar_range_m).facing(x, y)
+        dist, idx, _ = cast(np.array([x, y]), angles, near.segments, spec.lidar_range_m)
         hit = idx >= 0
         keep = hit & (self.rng.random(len(angles)) > spec.lidar_dropout)
         d = dist[keep] + self.rng.normal(0.0, spec.lidar_noise_m, int(keep.sum()))
@@ -267,6 +306,7 @@ class SensorRig:
             ]
         )
         near = self.near_scene(scene, origin[0], origin[1], spec.camera_range_m)
+        near = near.facing(float(origin[0]), float(origin[1]))
         mounts = np.radians(np.array(spec.camera_yaws_deg))
         angles = (self.cam_angles[None, :] + (yaw + mounts)[:, None]).reshape(-1)
         dist, idx, static_depth = cast(
@@ -301,7 +341,8 @@ class SensorRig:
 
     @staticmethod
     def near_scene(scene: Scene, x: float, y: float, radius: float) -> Scene:
-        """The part of ``scene`` whose segments come within ``radius`` (box test)."""
+        """The part of ``scene`` whose segments come within ``radius`` (box
+        test; a polygon with one edge within is kept whole)."""
         seg = scene.segments
         if len(seg) == 0:
             return scene
@@ -315,7 +356,10 @@ class SensorRig:
             & (hi_y > y - radius)
             & (lo_y < y + radius)
         )
-        return Scene(seg[near], scene.colours[near], scene.static[near])
+        if scene.sides:
+            k = scene.sides
+            near = np.repeat(near.reshape(-1, k).any(axis=1), k)
+        return scene.select(near)
 
     def _overlay_devices(
         self,

@@ -161,3 +161,36 @@ def test_gnss_and_compass_are_noisy_but_close() -> None:
     assert fixes[:, 0].std() == pytest.approx(0.3, rel=0.2)
     assert fixes[:, 0].mean() == pytest.approx(10.0, abs=0.1)
     assert fixes[:, 2].mean() == pytest.approx(0.5, abs=0.01)
+
+
+def test_rays_see_the_same_with_back_faces_dropped() -> None:
+    from services.driving.geometry import box_corners
+
+    rng = np.random.default_rng(4)
+    n = 60
+    r, a = rng.uniform(6.0, 35.0, n), rng.uniform(-math.pi, math.pi, n)
+    corners = box_corners(
+        r * np.cos(a),
+        r * np.sin(a),
+        rng.uniform(-math.pi, math.pi, n),
+        rng.uniform(0.5, 5.0, n),
+        rng.uniform(0.5, 2.5, n),
+    )
+    scene = Scene.boxes(corners, rng.random((n, 3)), False)
+    angles = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    for x, y in ((0.0, 0.0), (3.0, -2.0)):
+        front = scene.facing(x, y)
+        assert len(front.segments) < 0.6 * len(scene.segments)
+        d_all, i_all, _ = cast(np.array([x, y]), angles, scene.segments, 40.0)
+        d_front, i_front, _ = cast(np.array([x, y]), angles, front.segments, 40.0)
+        assert (i_all >= 0).sum() > 100
+        np.testing.assert_allclose(d_front, d_all, atol=1e-4)
+        assert ((i_front >= 0) == (i_all >= 0)).all()
+        np.testing.assert_allclose(
+            front.colours[i_front[i_front >= 0]], scene.colours[i_all[i_all >= 0]]
+        )
+    # standing inside a box, its walls all around are still seen
+    cx, cy = float(corners[0, :, 0].mean()), float(corners[0, :, 1].mean())
+    inside = scene.facing(cx, cy)
+    d_in, _, _ = cast(np.array([cx, cy]), angles, inside.segments, 40.0)
+    assert (d_in < 3.0).all()
