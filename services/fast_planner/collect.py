@@ -16,6 +16,15 @@ command; frames whose label horizon overlaps a spell are not saved, so
 every label is the expert's own driving, and the frames right after a
 spell show the expert bringing the car back (flagged ``recovery``).
 
+**Stop spells** brake the car to a standstill where the expert would drive
+on, and hold it there for a moment. The expert then sets off again, so
+the frames after such a spell show a standing car whose plan starts:
+without them nearly every standing frame is one where the expert waits
+(a red light, a queue), and a planner learns that a car that stands
+stays standing (the inertia problem of behaviour cloning, Codevilla et
+al., "Exploring the Limitations of Behavior Cloning for Autonomous
+Driving", ICCV 2019).
+
 A frame is saved every ``save_every_ticks`` (every ``still_every_ticks``
 while the car stands and will stand). Routes are atomic: a route's shards
 are written, then its manifest record, so re-running the same command
@@ -98,6 +107,16 @@ class PerturbConfig(ServiceConfig):
     recovery_s: float = Field(
         default=3.0, gt=0.0, description="frames this soon after a spell are 'recovery'"
     )
+    stop_rate_per_s: float = Field(
+        default=0.0,
+        ge=0.0,
+        description="stop spells started per second of driving: brake to a "
+        "standstill where the expert drives on, then let it set off",
+    )
+    stop_min_speed_mps: float = Field(default=2.0, ge=0.0)
+    stop_hold_s: tuple[float, float] = Field(
+        default=(0.5, 3.0), description="range of the standstill of a stop spell"
+    )
 
 
 class CollectConfig(ServiceConfig):
@@ -144,6 +163,8 @@ class _Spell:
     until_t: float
     steer: float
     coast: bool
+    hold_s: float | None = None
+    """A stop spell: brake, then stand this long (``until_t`` set once standing)."""
 
 
 class Perturber:
@@ -158,20 +179,19 @@ class Perturber:
         """(the control to execute, whether it is perturbed)."""
         from services.sim.world.world import Control
 
-        cfg = self.cfg
-        if self.spell is not None and t_s >= self.spell.until_t:
-            self.spell = None
-        if (
-            self.spell is None
-            and speed_mps >= cfg.min_speed_mps
-            and self.rng.random() < cfg.rate_per_s * dt_s
-        ):
-            side = 1.0 if self.rng.random() < 0.5 else -1.0
-            self.spell = _Spell(
-                until_t=t_s + float(self.rng.uniform(*cfg.duration_s)),
-                steer=side * float(self.rng.uniform(*cfg.steer)),
-                coast=bool(self.rng.random() < cfg.pedal_share),
-            )
+        spell = self.spell
+        if spell is not None and spell.hold_s is not None:
+            if speed_mps < 0.1 and math.isinf(spell.until_t):
+                spell.until_t = t_s + spell.hold_s
+            if t_s < spell.until_t:
+                return Control(steer=control.steer, throttle=0.0, brake=1.0), True
+            self.spell = spell = None
+        if spell is not None and t_s >= spell.until_t:
+            self.spell = spell = None
+        if spell is None:
+            self.spell = self._start(control, t_s, speed_mps, dt_s)
+            if self.spell is not None and self.spell.hold_s is not None:
+                return self.apply(control, t_s, speed_mps, dt_s)
         if self.spell is None:
             return control, False
         steer = float(np.clip(control.steer + self.spell.steer, -1.0, 1.0))
@@ -180,6 +200,27 @@ class Perturber:
         return Control(
             steer=steer, throttle=control.throttle, brake=control.brake
         ), True
+
+    def _start(self, control, t_s: float, speed_mps: float, dt_s: float):
+        """A new spell, or None."""
+        cfg = self.cfg
+        # only where the expert drives on (not where it brakes anyway)
+        if (
+            cfg.stop_rate_per_s > 0.0
+            and speed_mps >= cfg.stop_min_speed_mps
+            and control.brake == 0.0
+            and self.rng.random() < cfg.stop_rate_per_s * dt_s
+        ):
+            hold = float(self.rng.uniform(*cfg.stop_hold_s))
+            return _Spell(until_t=math.inf, steer=0.0, coast=False, hold_s=hold)
+        if speed_mps >= cfg.min_speed_mps and self.rng.random() < cfg.rate_per_s * dt_s:
+            side = 1.0 if self.rng.random() < 0.5 else -1.0
+            return _Spell(
+                until_t=t_s + float(self.rng.uniform(*cfg.duration_s)),
+                steer=side * float(self.rng.uniform(*cfg.steer)),
+                coast=bool(self.rng.random() < cfg.pedal_share),
+            )
+        return None
 
 
 @dataclass

@@ -141,3 +141,26 @@ def test_progress_writes_plain_lines_off_a_terminal() -> None:
     assert lines[0].startswith("collect: 0/10 frames")
     assert "4/10 frames (40%, 1 routes" in lines[-1]
     assert "\r" not in stream.getvalue()
+
+
+def test_stop_spells_brake_to_a_standstill_hold_then_release() -> None:
+    p = Perturber(
+        PerturbConfig(rate_per_s=0.0, stop_rate_per_s=1000.0, stop_hold_s=(1.0, 1.0)),
+        np.random.default_rng(0),
+    )
+    go = Control(steer=0.1, throttle=0.6, brake=0.0)
+    control, flag = p.apply(go, 0.0, 8.0, 0.05)
+    assert flag and control.brake == 1.0 and control.throttle == 0.0
+    assert control.steer == pytest.approx(0.1)  # the expert still steers
+    # braking until the car stands, then standing for hold_s
+    assert p.apply(go, 2.0, 3.0, 0.05)[1]
+    assert p.apply(go, 3.0, 0.0, 0.05)[1]
+    assert p.apply(go, 3.9, 0.0, 0.05)[1]
+    control, flag = p.apply(go, 4.05, 0.0, 0.05)
+    assert not flag and control == go  # released: the expert sets off
+    # no stop spell where the expert brakes anyway, or while slow
+    q = Perturber(
+        PerturbConfig(rate_per_s=0.0, stop_rate_per_s=1000.0), np.random.default_rng(0)
+    )
+    assert not q.apply(Control(steer=0.0, throttle=0.0, brake=0.4), 0.0, 8.0, 0.05)[1]
+    assert not q.apply(go, 0.0, 1.0, 0.05)[1]
