@@ -41,9 +41,7 @@ def _serve(args: argparse.Namespace, shutdown: Shutdown) -> int:
     try:
         service = ArbiterService(bus, config)
         _log.info("arbiter ready", run=args.run, llm=config.llm_enabled)
-        print("arbiter ready", flush=True)
-        while not shutdown.is_set():
-            service.step(0.2)
+        shutdown.serve("arbiter ready", service.step)
     finally:
         if service is not None:
             _log.info("arbiter stopped", **service.counters)

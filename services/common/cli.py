@@ -109,6 +109,10 @@ def zenoh_settings_from_args(args: argparse.Namespace) -> ZenohSettings:
     )
 
 
+SERVE_POLL_S = 0.2
+"""How long one service step waits for input before the shutdown flag is polled."""
+
+
 class Shutdown:
     """Set by SIGINT/SIGTERM; service loops poll or wait on it."""
 
@@ -133,6 +137,13 @@ class Shutdown:
 
     def set(self) -> None:
         self.event.set()
+
+    def serve(self, ready: str, step: Callable[[float], object]) -> None:
+        """Announce ``ready`` on stdout (launchers wait for that line), then
+        call ``step(poll_s)`` until a signal asks the service to stop."""
+        print(ready, flush=True)
+        while not self.is_set():
+            step(SERVE_POLL_S)
 
 
 def run_main(

@@ -93,9 +93,7 @@ def _serve(args: argparse.Namespace, shutdown: Shutdown) -> int:
             threads=planner.threads,
             run=args.run,
         )
-        print("planner ready", flush=True)
-        while not shutdown.is_set():
-            agent.step(0.2)
+        shutdown.serve("planner ready", agent.step)
     finally:
         bus.close()
     return 0

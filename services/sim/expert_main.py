@@ -89,10 +89,7 @@ def _serve(args: argparse.Namespace, shutdown: Shutdown) -> int:
 
     bus = ZenohBus(zenoh_settings_from_args(args), run=args.run)
     try:
-        agent = ExpertAgent(bus)
-        print("expert ready", flush=True)
-        while not shutdown.is_set():
-            agent.step(0.2)
+        shutdown.serve("expert ready", ExpertAgent(bus).step)
     finally:
         bus.close()
     return 0
