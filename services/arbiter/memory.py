@@ -16,7 +16,12 @@ radius, same place) and replaces
 
 Detections that moved more than the match radius are not matched and keep
 their own values, so moving traffic is described as the planner saw it.
-Pure: plain arrays in and out.
+
+:class:`VehicleSpeeds` does the same for the fast safety controller, every
+tick and for vehicles only: a standing car whose velocity head reads a few
+m/s would otherwise be predicted to roll into the path and hold the car
+for good. Pedestrians keep their own speeds (a walker can step into the
+place another one stood). Pure: plain arrays in and out.
 """
 
 from __future__ import annotations
@@ -26,10 +31,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from schemas.common import ActorKind
 from schemas.planner import OBJECT_COLUMNS
 from services.driving.geometry import to_world
 
-__all__ = ["DetectionMemory", "MemoryConfig"]
+__all__ = ["DetectionMemory", "MemoryConfig", "VehicleSpeeds"]
 
 _COL = {name: k for k, name in enumerate(OBJECT_COLUMNS)}
 
@@ -114,6 +120,71 @@ class DetectionMemory:
                 votes[kind] = votes.get(kind, 0.0) + max(score, 1e-3)
             rows[k, _COL["kind"]] = max(votes, key=lambda c: (votes[c], -c))
             rows[k, _COL["score"]] = float(np.mean(scores))
+        return rows.astype(np.float32)
+
+
+class VehicleSpeeds:
+    """Vehicle speeds no higher than their displacement over the last
+    ``window_s`` says (the fast controller's view, every tick).
+
+    Frames are kept every ``every_s`` (world frame); a vehicle matched to
+    one within ``match_m`` at least ``min_span_s`` ago moves at most at
+    that displacement over that time.
+    """
+
+    def __init__(
+        self,
+        window_s: float = 2.0,
+        every_s: float = 0.2,
+        match_m: float = 1.5,
+        min_span_s: float = 1.0,
+    ) -> None:
+        self.window_s, self.every_s = window_s, every_s
+        self.match_m, self.min_span_s = match_m, min_span_s
+        self._frames: deque[tuple[float, np.ndarray]] = deque()
+
+    def reset(self) -> None:
+        self._frames.clear()
+
+    def update(
+        self, sim_time_s: float, objects: np.ndarray, pose: tuple[float, float, float]
+    ) -> np.ndarray:
+        """``objects`` (ego-frame rows) with steadier vehicle speeds, float32;
+        this frame is kept for later ticks."""
+        rows = _rows(objects).copy()
+        while self._frames and sim_time_s - self._frames[0][0] > self.window_s:
+            self._frames.popleft()
+        if self._frames and sim_time_s < self._frames[-1][0]:
+            self._frames.clear()  # time went back: a restarted route
+        vehicle = np.flatnonzero(
+            np.round(rows[:, _COL["kind"]]) == int(ActorKind.VEHICLE)
+        )
+        xy = _world_xy(rows, pose)
+        if len(vehicle) and self._frames:
+            here = xy[vehicle]
+            since = np.full(len(vehicle), np.nan)
+            start = np.zeros_like(here)
+            for t, seen in self._frames:  # oldest first: the first match is the oldest
+                if sim_time_s - t < self.min_span_s or len(seen) == 0:
+                    break
+                d = np.hypot(
+                    here[:, None, 0] - seen[None, :, 0],
+                    here[:, None, 1] - seen[None, :, 1],
+                )
+                j = np.argmin(d, axis=1)
+                new = np.isnan(since) & (d[np.arange(len(here)), j] <= self.match_m)
+                since[new] = t
+                start[new] = seen[j[new]]
+            matched = np.flatnonzero(np.isfinite(since))
+            if len(matched):
+                moved = np.hypot(*(here[matched] - start[matched]).T)
+                speed = moved / (sim_time_s - since[matched])
+                k = vehicle[matched]
+                rows[k, _COL["speed_mps"]] = np.minimum(
+                    rows[k, _COL["speed_mps"]], speed
+                )
+        if not self._frames or sim_time_s - self._frames[-1][0] >= self.every_s - 1e-6:
+            self._frames.append((sim_time_s, xy[vehicle]))
         return rows.astype(np.float32)
 
 

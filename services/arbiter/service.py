@@ -58,7 +58,7 @@ from schemas.topics import (
     SENSORS,
 )
 from services.arbiter.config import ArbiterConfig
-from services.arbiter.memory import DetectionMemory
+from services.arbiter.memory import DetectionMemory, VehicleSpeeds
 from services.arbiter.modes import (
     Answer,
     Effect,
@@ -155,6 +155,8 @@ class ArbiterService:
             WorkerClient(bus, self.cfg.client) if self.cfg.llm_enabled else None
         )
         self.fast = FastController(self.cfg.fast)
+        self.vehicle_speeds = VehicleSpeeds()
+        self._tracked_plan: tuple[Plan, Plan] | None = None
         self.slow = SlowController(self.cfg.slow, self.cfg.fast)
         self.pose = PoseFilter(self.cfg.gnss_gain)
         self.signal_wait = SignalWait()
@@ -228,7 +230,11 @@ class ArbiterService:
         route_xy = np.asarray(frame.route_xy_m)
         self._route_at = self.progress.update(route_xy, pose[0], pose[1])
         age = MAX_AGE_S if plan is None else max(t - plan.sim_time_s, 0.0)
-        fast = self.fast.step(plan, frame.speed_mps, t) if plan is not None else None
+        fast = (
+            self.fast.step(self._tracked(plan, pose), frame.speed_mps, t)
+            if plan is not None
+            else None
+        )
         held = self.handoff.mode is Mode.PROTECTIVE_STOP
         if held and plan is not None:
             route.memory.observe(t, np.asarray(plan.objects), pose)
@@ -279,6 +285,8 @@ class ArbiterService:
         self._end_record("the route ended")
         self.route = _Route(route_id=frame.route_id)
         self.fast.reset()
+        self.vehicle_speeds.reset()
+        self._tracked_plan = None
         self.slow.stop()
         self.pose.reset()
         self.progress.reset()
@@ -318,6 +326,16 @@ class ArbiterService:
                 route.time_mode = pending.result(0.0).status.time_mode
             except QueryError as exc:
                 _log.warning("sim status unknown; assuming lockstep", error=str(exc))
+
+    def _tracked(self, plan: Plan, pose: tuple[float, float, float]) -> Plan:
+        """``plan`` with vehicle speeds checked against their displacement
+        (:class:`VehicleSpeeds`), once per plan."""
+        if self._tracked_plan is None or self._tracked_plan[0] is not plan:
+            objects = self.vehicle_speeds.update(
+                plan.sim_time_s, np.asarray(plan.objects), pose
+            )
+            self._tracked_plan = (plan, plan.model_copy(update={"objects": objects}))
+        return self._tracked_plan[1]
 
     def _plan_for(self, frame: SensorFrame, route: _Route) -> Plan | None:
         """Plan(k) for frame k, waiting a bounded wall time; else the newest."""

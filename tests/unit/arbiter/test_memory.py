@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from schemas.common import ActorKind
-from services.arbiter.memory import DetectionMemory, MemoryConfig
+from services.arbiter.memory import DetectionMemory, MemoryConfig, VehicleSpeeds
 from services.driving.geometry import to_local
 
 DT_S = 0.05
@@ -90,3 +90,46 @@ def test_old_frames_are_forgotten_and_clear_forgets_all() -> None:
     assert memory.steady(5.1, now, (0.0, 0.0, 0.0)).shape == (1, 8)
     assert memory.steady(5.1, np.zeros((0, 8)), (0.0, 0.0, 0.0)).shape == (0, 8)
     assert math.isclose(memory.span_s, 0.0)
+
+
+def test_vehicle_speeds_a_parked_car_passed_at_speed_reads_as_standing() -> None:
+    speeds = VehicleSpeeds()
+    rng = np.random.default_rng(1)
+    parked = np.array([[60.0, 3.5]])  # world frame, beside the lane
+    walker = np.array([[50.0, -4.0]])
+    out = None
+    for k in range(40):  # 2 s at 10 m/s
+        t = k * DT_S
+        pose = (10.0 * t, 0.0, 0.0)
+        car = to_local(parked, *pose)[0] + rng.normal(0, 0.15, 2)
+        ped = to_local(walker + [0.0, 1.4 * t], *pose)[0]
+        oncoming = to_local(np.array([[120.0 - 8.0 * t, 3.5]]), *pose)[0]
+        objects = np.array(
+            [
+                row(car[0], car[1], 2.5, 0.9, ActorKind.VEHICLE),  # false speed
+                row(ped[0], ped[1], 1.4, 0.9, ActorKind.PEDESTRIAN),
+                row(oncoming[0], oncoming[1], 8.0, 0.9, ActorKind.VEHICLE),
+            ]
+        )
+        out = speeds.update(t, objects, pose)
+        if k < 20:  # under min_span_s: nothing to go by yet
+            assert out[0, 3] == pytest.approx(2.5)
+    assert out is not None
+    assert out[0, 3] < 0.5  # the parked car stands
+    assert out[1, 3] == pytest.approx(1.4)  # walkers keep their own speed
+    assert out[2, 3] == pytest.approx(8.0)  # moving traffic keeps its speed
+    speeds.reset()
+    assert speeds.update(0.0, objects, (0.0, 0.0, 0.0))[0, 3] == pytest.approx(2.5)
+
+
+def test_vehicle_speeds_a_slow_car_keeps_its_true_speed() -> None:
+    speeds = VehicleSpeeds()
+    out = None
+    for k in range(60):
+        t = k * DT_S
+        out = speeds.update(
+            t,
+            np.array([row(15.0 + 0.5 * t, 0.0, 3.0, 0.9, ActorKind.VEHICLE)]),
+            (0.0, 0.0, 0.0),
+        )
+    assert out is not None and out[0, 3] == pytest.approx(0.5, abs=0.05)
