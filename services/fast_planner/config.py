@@ -119,6 +119,12 @@ class TrainConfig(ServiceConfig):
         description="train on the frames approaching a signalised stop line "
         "(within the label range) and as many other frames drawn at random",
     )
+    start_focus_mps: float | None = Field(
+        default=None,
+        gt=0.0,
+        description="train on the frames slower than this (standing, setting off) "
+        "and as many other frames drawn at random",
+    )
     model: ModelConfig = Field(default_factory=ModelConfig)
 
 

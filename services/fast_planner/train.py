@@ -127,6 +127,10 @@ def _load(dirs: list[Path], split: str, cfg: TrainConfig) -> Tensors:
         frames = frames.subset(np.flatnonzero(frames.arrays["recovery"] == 0))
     if split == "train" and cfg.signal_focus:
         frames = frames.subset(signal_focus_frames(frames.arrays, cfg.seed))
+    if split == "train" and cfg.start_focus_mps is not None:
+        frames = frames.subset(
+            start_focus_frames(frames.arrays, cfg.start_focus_mps, cfg.seed)
+        )
     return Tensors(frames, cfg.model)
 
 
@@ -138,7 +142,23 @@ def signal_focus_frames(arrays: dict[str, np.ndarray], seed: int) -> np.ndarray:
     the time, without forgetting the rest of the driving.
     """
     near = np.isfinite(arrays["stop_line_m"]) & (arrays["signal_state"] > 0)
-    focus, other = np.flatnonzero(near), np.flatnonzero(~near)
+    return _focus_and_as_many(near, seed)
+
+
+def start_focus_frames(
+    arrays: dict[str, np.ndarray], below_mps: float, seed: int
+) -> np.ndarray:
+    """Indices of the frames slower than ``below_mps`` (standing, setting
+    off, stopping), and as many other frames drawn with ``seed``, sorted.
+
+    A fine-tune on these weighs the planner's one hard choice at a standstill,
+    wait or set off, as much as all the rest of the driving.
+    """
+    return _focus_and_as_many(arrays["speed_mps"] < below_mps, seed)
+
+
+def _focus_and_as_many(focus_mask: np.ndarray, seed: int) -> np.ndarray:
+    focus, other = np.flatnonzero(focus_mask), np.flatnonzero(~focus_mask)
     rng = np.random.default_rng([seed, 7])
     picked = rng.choice(other, size=min(len(other), len(focus)), replace=False)
     return np.sort(np.concatenate([focus, picked]))

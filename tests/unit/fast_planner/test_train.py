@@ -14,7 +14,12 @@ import yaml
 from services.common.errors import ConfigError
 from services.fast_planner.checkpoint import load_checkpoint
 from services.fast_planner.config import ModelConfig, TrainConfig
-from services.fast_planner.train import main, signal_focus_frames, train
+from services.fast_planner.train import (
+    main,
+    signal_focus_frames,
+    start_focus_frames,
+    train,
+)
 from services.fast_planner.training import open_loop_metrics
 from tests.unit.fast_planner.conftest import write_dataset
 
@@ -79,6 +84,13 @@ def test_signal_focus_keeps_signal_approaches_and_as_many_others() -> None:
     assert np.all(np.diff(idx) > 0)
     again = signal_focus_frames({"stop_line_m": line, "signal_state": state}, seed=0)
     assert np.array_equal(idx, again)
+
+
+def test_start_focus_keeps_the_slow_frames_and_as_many_others() -> None:
+    speed = np.array([0.0, 9.0, 8.0, 0.2, 7.0, 6.0, 1.0, 12.0], np.float32)
+    idx = start_focus_frames({"speed_mps": speed}, 1.5, seed=0)
+    assert {0, 3, 6} <= set(idx.tolist()) and len(idx) == 6
+    assert np.array_equal(idx, start_focus_frames({"speed_mps": speed}, 1.5, seed=0))
 
 
 def test_a_fine_tune_starts_from_the_given_weights(
