@@ -124,12 +124,15 @@ class DetectionMemory:
 
 
 class VehicleSpeeds:
-    """Vehicle speeds no higher than their displacement over the last
-    ``window_s`` says (the fast controller's view, every tick).
+    """Vehicles that stayed put read as standing (the fast controller's view,
+    every tick).
 
-    Frames are kept every ``every_s`` (world frame); a vehicle matched to
-    one within ``match_m`` at least ``min_span_s`` ago moves at most at
-    that displacement over that time.
+    Frames are kept every ``every_s`` (world frame). A vehicle matched to a
+    detection within ``match_m`` at least ``min_span_s`` ago, whose
+    displacement since then is slower than ``still_mps``, stands: its speed
+    becomes that displacement speed. Every other vehicle keeps the speed
+    its detection gives, so a car setting off is not slowed down in the
+    controller's predictions beyond its first metre.
     """
 
     def __init__(
@@ -138,9 +141,11 @@ class VehicleSpeeds:
         every_s: float = 0.2,
         match_m: float = 1.5,
         min_span_s: float = 1.0,
+        still_mps: float = 0.5,
     ) -> None:
         self.window_s, self.every_s = window_s, every_s
         self.match_m, self.min_span_s = match_m, min_span_s
+        self.still_mps = still_mps
         self._frames: deque[tuple[float, np.ndarray]] = deque()
 
     def reset(self) -> None:
@@ -179,9 +184,10 @@ class VehicleSpeeds:
             if len(matched):
                 moved = np.hypot(*(here[matched] - start[matched]).T)
                 speed = moved / (sim_time_s - since[matched])
-                k = vehicle[matched]
+                still = speed < self.still_mps
+                k = vehicle[matched[still]]
                 rows[k, _COL["speed_mps"]] = np.minimum(
-                    rows[k, _COL["speed_mps"]], speed
+                    rows[k, _COL["speed_mps"]], speed[still]
                 )
         if not self._frames or sim_time_s - self._frames[-1][0] >= self.every_s - 1e-6:
             self._frames.append((sim_time_s, xy[vehicle]))

@@ -122,14 +122,18 @@ def test_vehicle_speeds_a_parked_car_passed_at_speed_reads_as_standing() -> None
     assert speeds.update(0.0, objects, (0.0, 0.0, 0.0))[0, 3] == pytest.approx(2.5)
 
 
-def test_vehicle_speeds_a_slow_car_keeps_its_true_speed() -> None:
+def test_vehicle_speeds_a_car_setting_off_keeps_its_own_speed() -> None:
     speeds = VehicleSpeeds()
     out = None
-    for k in range(60):
+    for k in range(70):  # 2 s standing (head: a false 2 m/s), then 2 m/s^2 off
         t = k * DT_S
+        go = max(t - 2.0, 0.0)
+        x = 15.0 + go * go
         out = speeds.update(
             t,
-            np.array([row(15.0 + 0.5 * t, 0.0, 3.0, 0.9, ActorKind.VEHICLE)]),
+            np.array([row(x, 0.0, max(2.0, 2.0 * go), 0.9, ActorKind.VEHICLE)]),
             (0.0, 0.0, 0.0),
         )
-    assert out is not None and out[0, 3] == pytest.approx(0.5, abs=0.05)
+        if k == 39:
+            assert out[0, 3] < 0.1  # stood 2 s: standing, whatever the head said
+    assert out is not None and out[0, 3] == pytest.approx(2.0 * 1.45)
