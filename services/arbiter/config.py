@@ -142,6 +142,13 @@ class FastSafetyConfig(ServiceConfig):
         gt=0.0,
         description="after a full stop the stop sign is ignored for this far",
     )
+    stop_go_s: float = Field(
+        default=2.5,
+        ge=0.0,
+        description="after a full stop at a sign the car sets off for this long "
+        "at stop_go_speed_mps at least, unless something is close ahead",
+    )
+    stop_go_speed_mps: float = Field(default=1.5, ge=0.0)
     lookahead_s: float = Field(default=0.8, gt=0.0)
     lookahead_min_m: float = Field(default=3.5, gt=0.0)
     lookahead_max_m: float = Field(default=10.0, gt=0.0)

@@ -17,7 +17,12 @@ earlier rule is the one reported:
    nearer than the stopping distance at ``too_late_decel_mps2`` is crossed.
 4. ``stop_sign`` / ``stop_sign_wait`` — the stop-sign probability is above
    its threshold: stop fully at the line, stand ``stop_hold_s``, then go,
-   and ignore the sign for the next ``stop_release_m``.
+   and ignore the sign for the next ``stop_release_m``. Going is the
+   controller's part: the network sees one frame and cannot know that the
+   car has already stood its time at the line (its plan keeps standing
+   there), so for ``stop_go_s`` after the stop the plan's speed is at least
+   ``stop_go_speed_mps`` unless an object is close ahead (every rule above
+   still brakes for what the car would meet).
 5. ``idm_follow`` — IDM on the bumper gap to the first object on the path
    (services.driving.kinematics.idm_accel), keeping ``idm_jam_m`` to a
    leader and ``static_jam_m`` (room to steer round) to a standing object.
@@ -37,6 +42,7 @@ handoff knows when the stop timer may run.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass, field
@@ -141,7 +147,15 @@ class StopSignMemory:
     odometer_m: float = 0.0
     served_at_m: float | None = None
     """Odometer reading when the last full stop was completed."""
+    served_t_s: float | None = None
+    """Sim time when the last full stop was completed."""
     standing_since_s: float | None = None
+
+    def going(self, sim_time_s: float, go_s: float) -> bool:
+        """Within ``go_s`` after a completed full stop."""
+        return (
+            self.served_t_s is not None and 0.0 <= sim_time_s - self.served_t_s <= go_s
+        )
 
 
 @dataclass(frozen=True)
@@ -280,6 +294,7 @@ def stop_sign(scene: Scene, memory: StopSignMemory) -> Constraint | None:
             memory.standing_since_s = t
         if t - memory.standing_since_s >= cfg.stop_hold_s:
             memory.served_at_m = memory.odometer_m
+            memory.served_t_s = t
             memory.standing_since_s = None
             return None
         return Constraint(Rule.STOP_SIGN_WAIT, HOLD_ACCEL_MPS2)
@@ -411,6 +426,11 @@ class FastController:
             self.stop_memory.odometer_m += v * (sim_time_s - self._last_t)
         self._last_t = sim_time_s
         scene = self.scene(plan, v, sim_time_s)
+        obstacle_ahead = self._obstacle_ahead(scene)
+        plan_v = scene.plan_speed_mps
+        if self.stop_memory.going(sim_time_s, cfg.stop_go_s) and not obstacle_ahead:
+            plan_v = max(plan_v, cfg.stop_go_speed_mps)
+            scene = dataclasses.replace(scene, plan_speed_mps=plan_v)
         constraints = [
             c
             for c in (
@@ -419,11 +439,7 @@ class FastController:
                 red_light(scene),
                 stop_sign(scene, self.stop_memory),
                 idm_follow(scene),
-                plan_speed(
-                    scene,
-                    self.speed.accel(scene.plan_speed_mps, v),
-                    self._obstacle_ahead(scene),
-                ),
+                plan_speed(scene, self.speed.accel(plan_v, v), obstacle_ahead),
             )
             if c is not None
         ]

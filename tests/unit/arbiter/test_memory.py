@@ -102,7 +102,7 @@ def test_vehicle_speeds_a_parked_car_passed_at_speed_reads_as_standing() -> None
         t = k * DT_S
         pose = (10.0 * t, 0.0, 0.0)
         car = to_local(parked, *pose)[0] + rng.normal(0, 0.15, 2)
-        ped = to_local(walker + [0.0, 1.4 * t], *pose)[0]
+        ped = to_local(walker + np.array([0.0, 1.4 * t]), *pose)[0]
         oncoming = to_local(np.array([[120.0 - 8.0 * t, 3.5]]), *pose)[0]
         objects = np.array(
             [

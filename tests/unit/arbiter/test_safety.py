@@ -163,6 +163,46 @@ def test_stop_sign_full_stop_then_go() -> None:
     assert road.ego.v > 7.0
 
 
+def stop_sign_at(line: float):
+    def flags(road: StraightRoad) -> dict:
+        ahead = line - road.ego.front_x
+        at_sign = -1.0 <= ahead <= 40.0
+        # a planner that cannot tell it has stood its time: it stands at the line
+        standing = road.ego.v < 0.5 and -1.0 <= ahead <= 6.0
+        return {
+            "stop_sign_prob": 0.9 if at_sign else 0.0,
+            "stop_line_x": line,
+            "plan_speed_mps": 0.1 if standing else None,
+        }
+
+    return flags
+
+
+def test_after_a_full_stop_at_a_sign_the_controller_sets_off() -> None:
+    road = StraightRoad(ego=Ego(v=10.0), plan_speed_mps=10.0)
+    results = drive(road, 25.0, stop_sign_at(70.0))
+    assert Rule.STOP_SIGN_WAIT in rules(results)
+    assert road.ego.front_x > 70.0 + 10.0  # the stand at the line was broken
+    # without the go the car stands at the line for good
+    held = StraightRoad(ego=Ego(v=10.0), plan_speed_mps=10.0)
+    drive_cfg = FastSafetyConfig(stop_go_s=0.0)
+    ctl = FastController(drive_cfg)
+    flags = stop_sign_at(70.0)
+    for _ in range(500):
+        result = ctl.step(held.plan(**flags(held)), held.ego.v, held.t)
+        held.step(result.actuation)
+    assert held.ego.front_x < 70.0 and held.ego.v < 0.05
+
+
+def test_after_a_full_stop_at_a_sign_a_close_object_keeps_the_car_standing() -> None:
+    line = 70.0
+    parked = Body(line + 9.0, 0.0, 0.0, 0.0)  # just across the line, in the way
+    road = StraightRoad(ego=Ego(v=10.0), bodies=[parked], plan_speed_mps=10.0)
+    results = drive(road, 25.0, stop_sign_at(line))
+    assert Rule.STOP_SIGN_WAIT in rules(results)
+    assert road.ego.front_x < line + 1.0 and road.ego.v < 0.05
+
+
 def test_ignores_a_slower_car_in_the_next_lane_and_an_oncoming_car() -> None:
     beside = Body(15.0, 3.5, 0.0, 3.0)
     oncoming = Body(60.0, 3.5, math.pi, 10.0)
