@@ -390,9 +390,10 @@ def plot_ablation(summary: Mapping[str, Any], out: Path, title: str = "") -> Pat
                 font=small,
                 anchor="mb",
             )
+        d.text((x0 - bar_w - 4, time_top + time_h + 8), name[:24], fill=INK, font=small)
         d.text(
-            (x0 - bar_w - 4, time_top + time_h + 8),
-            f"{name[:24]}: LeAD {_pct(block['change']['time_per_km_pct'])}",
+            (x0 - bar_w - 4, time_top + time_h + 24),
+            f"LeAD {_pct(block['change']['time_per_km_pct'])} s/km",
             fill=INK,
             font=small,
         )
