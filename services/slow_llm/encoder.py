@@ -289,7 +289,27 @@ class Scene:
     cone or a warning triangle belong to the obstruction)."""
     vehicles_in_obstruction: int = 0
     """Standing vehicles that are part of a static obstruction."""
+    stood_long: bool = False
+    """Stopped for over ``LONG_STOP_S`` (the top band of the stopped-for text)."""
     offered: tuple[Decision, ...] = ()
+
+    @property
+    def open_road(self) -> bool:
+        """No junction, light or stop sign ahead within the map's look-ahead."""
+        return not (
+            self.in_junction
+            or self.junction_ahead_m is not None
+            or self.signal_ahead
+            or self.red_light
+            or self.stop_sign_ahead
+        )
+
+    @property
+    def stuck_queue(self) -> bool:
+        """Vehicles standing in line in front of the holder for over
+        ``LONG_STOP_S`` on an open road: nothing ahead for them to wait for,
+        so they are a stationary obstruction, not a queue that clears."""
+        return bool(self.queue_ahead) and self.stood_long and self.open_road
 
     @property
     def holder(self) -> Participant | None:
@@ -321,13 +341,22 @@ def _room(free_m: float, lane_width_m: float, nudge_m: float) -> Room:
     return Room.NONE
 
 
+LONG_STOP_S = 40.0
+"""Stopped for longer than this, a line of standing vehicles on an open road
+is no longer a queue that clears by itself."""
+
+
 def _stopped_text(stopped_for_s: float) -> str:
     if stopped_for_s < 1.0:
         return "you are not stopped"
-    for limit, text in ((10.0, "under 10 s"), (20.0, "10-20 s"), (40.0, "20-40 s")):
+    for limit, text in (
+        (10.0, "under 10 s"),
+        (20.0, "10-20 s"),
+        (LONG_STOP_S, "20-40 s"),
+    ):
         if stopped_for_s < limit:
             return f"you have been stopped for {text}"
-    return "you have been stopped for over 40 s"
+    return f"you have been stopped for over {LONG_STOP_S:g} s"
 
 
 def _adjacent(road_adjacent: list[AdjacentLane], side: LaneSide) -> LaneFacts | None:
@@ -477,6 +506,7 @@ def describe(query: SceneQuery) -> Scene:
         speed_limit_kmh=int(round(road.speed_limit_mps * 3.6 / 10.0) * 10),
         ego_speed=Speed.of(query.ego_speed_mps),
         stopped_for=_stopped_text(query.stopped_for_s),
+        stood_long=query.stopped_for_s >= LONG_STOP_S,
         next_command=query.next_command,
         next_command_at=Distance.of(query.next_command_distance_m),
         participants=participants,

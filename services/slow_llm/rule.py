@@ -145,7 +145,14 @@ class _Reasoner:
                 f"{h.occupancy.value.replace('your', 'my')}, "
                 f"{state}."
             )
-            if s.queue_ahead:
+            if s.stuck_queue:
+                parts.append(
+                    f"{s.queue_ahead} more vehicle(s) stand in line in front of "
+                    f"it; they have not moved for over 40 s and nothing is ahead "
+                    f"for them to wait for: together a stationary obstruction "
+                    f"about {s.blockage_length_m:g} m long."
+                )
+            elif s.queue_ahead:
                 parts.append(
                     f"{s.queue_ahead} more vehicle(s) queue in front of it: a queue."
                 )
@@ -209,7 +216,7 @@ class _Reasoner:
             return f"{h.label} is moving, not an obstruction"
         if h.kind in (ActorKind.PEDESTRIAN, ActorKind.BICYCLE):
             return f"{h.label} is a person; I do not drive round people in my lane"
-        if s.queue_ahead:
+        if s.queue_ahead and not s.stuck_queue:
             return "it is a queue: passing one car only puts me beside the next"
         if s.red_light:
             return "the light ahead is red: the car ahead is waiting, not stuck"
@@ -236,6 +243,12 @@ class _Reasoner:
             )
         if not h.still:
             return _Check(True, f"safe, and the wait is short: {h.label} is moving")
+        if self.scene.stuck_queue:
+            return _Check(
+                True,
+                "safe, but the line in front has stood for over 40 s with no "
+                "junction or light ahead: it is not a queue that clears",
+            )
         if self.scene.queue_ahead or self.scene.red_light:
             return _Check(True, "safe; the queue or the light will clear by itself")
         return _Check(

@@ -207,6 +207,23 @@ def test_a_broken_down_car_behind_its_warning_triangle_is_overtaken() -> None:
     assert "1 standing vehicle(s) just beyond it" in answer["perception"]
 
 
+def test_a_line_that_stood_long_on_an_open_road_is_passed_as_an_obstruction() -> None:
+    """A broken-down car and its warning triangle read as two standing cars:
+    after 40 s with nothing ahead to wait for, it is no longer a queue."""
+    line = [obj(7.0, -0.6), obj(14.5, -0.6)]
+    assert decide(query(line, stopped_for_s=30.0))[0] is Decision.HOLD
+    decision, answer = decide(query(line, stopped_for_s=45.0))
+    assert decision is Decision.OVERTAKE_LEFT
+    assert "not moved for over 40 s" in answer["perception"]
+    # still waited for with oncoming traffic, or a junction or light ahead
+    assert decide(query([*line, ONCOMING_NEAR], stopped_for_s=45.0))[0] in (
+        Decision.HOLD,
+        Decision.STOP,
+    )
+    assert decide(query(line, stopped_for_s=45.0, junction_m=35.0))[0] is Decision.HOLD
+    assert decide(query(line, stopped_for_s=45.0, signal=True))[0] is Decision.HOLD
+
+
 def test_a_queue_behind_a_car_is_still_a_queue_with_a_cone_in_front() -> None:
     queue = [obj(7.0, 0.0), obj(14.5, 0.0), cone(19.5, 0.0)]
     assert decide(query(queue))[0] is Decision.HOLD
