@@ -37,6 +37,13 @@ class SimConfig(ServiceConfig):
         gt=0.0,
         description="lockstep: wall time to wait for ControlCommand(k)",
     )
+    first_control_timeout_s: float = Field(
+        default=30.0,
+        gt=0.0,
+        description="lockstep: wall time to wait for a route's first command "
+        "(agents fetch the map and build their lane model when a route starts; "
+        "a shorter wait would make the run depend on the machine's speed)",
+    )
     max_defer_s: float = Field(
         default=60.0,
         gt=0.0,

@@ -280,10 +280,12 @@ class SimService:
         cfg = self.config
         last = FULL_BRAKE
         late_run = 0
+        timeout_s = cfg.first_control_timeout_s
         while not self._stop.is_set() and world.ended is None:
             tick = world.tick
             self._publish_tick(world)
-            command = self._wait_control(tick, cfg.control_timeout_s)
+            command = self._wait_control(tick, timeout_s)
+            timeout_s = cfg.control_timeout_s
             if command is None:
                 self._counters["late_controls"] += 1
                 late_run += 1

@@ -119,7 +119,12 @@ def run_for_ticks(eval_bus: Bus, service: SimService, ticks: int) -> dict:
 
 
 def test_the_sim_waits_for_a_declared_slow_system_wait(buses) -> None:
-    cfg = SimConfig(control_timeout_s=0.3, max_late_in_a_row=3, agent_wait_s=10.0)
+    cfg = SimConfig(
+        control_timeout_s=0.3,
+        first_control_timeout_s=0.3,
+        max_late_in_a_row=3,
+        agent_wait_s=10.0,
+    )
     service = SimService(buses("d1"), cfg)
     agent = DeferringAgent(buses("d1"), defer_tick=10, defer_s=5.0, answer_after_s=1.0)
     loop = Loop(agent.step)
@@ -136,7 +141,12 @@ def test_the_sim_waits_for_a_declared_slow_system_wait(buses) -> None:
 
 
 def test_a_declared_wait_that_runs_out_is_a_late_control(buses) -> None:
-    cfg = SimConfig(control_timeout_s=0.3, max_late_in_a_row=3, agent_wait_s=10.0)
+    cfg = SimConfig(
+        control_timeout_s=0.3,
+        first_control_timeout_s=0.3,
+        max_late_in_a_row=3,
+        agent_wait_s=10.0,
+    )
     service = SimService(buses("d2"), cfg)
     agent = DeferringAgent(buses("d2"), defer_tick=10, defer_s=0.5, answer_after_s=None)
     loop = Loop(agent.step)

@@ -102,7 +102,12 @@ def test_silent_agent_gets_late_controls_and_the_route_ends(stack) -> None:
     agent_bus.subscribe(__import__("schemas.topics", fromlist=["TRUTH"]).TRUTH)
     service = SimService(
         sim_bus,
-        SimConfig(control_timeout_s=0.05, max_late_in_a_row=20, agent_wait_s=5.0),
+        SimConfig(
+            control_timeout_s=0.05,
+            first_control_timeout_s=0.05,
+            max_late_in_a_row=20,
+            agent_wait_s=5.0,
+        ),
     )
     try:
         assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=SHORT).ok

@@ -73,7 +73,9 @@ def test_a_stopped_route_is_announced_once() -> None:
     sim_bus, eval_bus = FakeBus(net, run="end"), FakeBus(net, run="end")
     eval_bus.subscribe(TRUTH)  # a listener, so the world starts at once
     events = eval_bus.subscribe(EVENTS)
-    service = SimService(sim_bus, SimConfig(control_timeout_s=0.02))
+    service = SimService(
+        sim_bus, SimConfig(control_timeout_s=0.02, first_control_timeout_s=0.02)
+    )
     try:
         assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=SHORT).ok
         assert admin(eval_bus, AdminOp.START).ok
@@ -82,3 +84,52 @@ def test_a_stopped_route_is_announced_once() -> None:
     finally:
         service.close()
     assert route_ends(events) == ["Failed - Stopped by the evaluator"]
+
+
+class _SlowStart(ExpertAgent):
+    """An expert that takes longer than the per-tick timeout to get ready for
+    a route (as an agent fetching the map and building its lanes on a busy
+    machine)."""
+
+    def __init__(self, bus: Bus, delay_s: float) -> None:
+        super().__init__(bus)
+        self.delay_s = delay_s
+
+    def _load_expert(self):
+        time.sleep(self.delay_s)
+        return super()._load_expert()
+
+
+def test_a_slow_first_command_of_a_route_is_waited_for() -> None:
+    def late_controls(first_timeout_s: float) -> int:
+        net = FakeNetwork()
+        sim_bus, agent_bus, eval_bus = (FakeBus(net, run="end") for _ in range(3))
+        cfg = SimConfig(
+            agent_wait_s=10.0,
+            control_timeout_s=0.1,
+            first_control_timeout_s=first_timeout_s,
+        )
+        service = SimService(sim_bus, cfg)
+        agent = _SlowStart(agent_bus, delay_s=0.5)
+        stop = threading.Event()
+
+        def drive() -> None:
+            while not stop.is_set():
+                agent.step(0.05)
+
+        thread = threading.Thread(target=drive, daemon=True)
+        try:
+            assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=SHORT, seed=1).ok
+            thread.start()
+            assert admin(eval_bus, AdminOp.START).ok
+            wait_end(eval_bus, 120.0)
+            record = admin(eval_bus, AdminOp.RESULTS).record
+        finally:
+            stop.set()
+            thread.join(5.0)
+            service.close()
+        assert record.status == "Completed"
+        return int(record.lead["late_controls"])
+
+    assert late_controls(first_timeout_s=10.0) == 0
+    assert late_controls(first_timeout_s=0.1) > 0  # without the longer first wait
