@@ -41,12 +41,13 @@ def route_ends(events) -> list[str]:
     return [e.message for e in events.drain() if e.kind is EventKind.ROUTE_ENDED]
 
 
-def test_a_completed_route_is_announced_once_after_its_record() -> None:
+def drive_with_expert(cfg: SimConfig, make_agent=ExpertAgent):
+    """(record, route-end messages) of SHORT driven by an expert agent."""
     net = FakeNetwork()
     sim_bus, agent_bus, eval_bus = (FakeBus(net, run="end") for _ in range(3))
     events = eval_bus.subscribe(EVENTS)
-    service = SimService(sim_bus, SimConfig(agent_wait_s=10.0))
-    agent = ExpertAgent(agent_bus)
+    service = SimService(sim_bus, cfg)
+    agent = make_agent(agent_bus)
     stop = threading.Event()
 
     def drive() -> None:
@@ -64,8 +65,13 @@ def test_a_completed_route_is_announced_once_after_its_record() -> None:
         stop.set()
         thread.join(5.0)
         service.close()
+    return record, route_ends(events)
+
+
+def test_a_completed_route_is_announced_once_after_its_record() -> None:
+    record, ends = drive_with_expert(SimConfig(agent_wait_s=10.0))
     assert record.status == "Completed"
-    assert route_ends(events) == ["Completed"]
+    assert ends == ["Completed"]
 
 
 def test_a_stopped_route_is_announced_once() -> None:
@@ -102,32 +108,12 @@ class _SlowStart(ExpertAgent):
 
 def test_a_slow_first_command_of_a_route_is_waited_for() -> None:
     def late_controls(first_timeout_s: float) -> int:
-        net = FakeNetwork()
-        sim_bus, agent_bus, eval_bus = (FakeBus(net, run="end") for _ in range(3))
         cfg = SimConfig(
             agent_wait_s=10.0,
             control_timeout_s=0.1,
             first_control_timeout_s=first_timeout_s,
         )
-        service = SimService(sim_bus, cfg)
-        agent = _SlowStart(agent_bus, delay_s=0.5)
-        stop = threading.Event()
-
-        def drive() -> None:
-            while not stop.is_set():
-                agent.step(0.05)
-
-        thread = threading.Thread(target=drive, daemon=True)
-        try:
-            assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=SHORT, seed=1).ok
-            thread.start()
-            assert admin(eval_bus, AdminOp.START).ok
-            wait_end(eval_bus, 120.0)
-            record = admin(eval_bus, AdminOp.RESULTS).record
-        finally:
-            stop.set()
-            thread.join(5.0)
-            service.close()
+        record, _ = drive_with_expert(cfg, lambda bus: _SlowStart(bus, delay_s=0.5))
         assert record.status == "Completed"
         return int(record.lead["late_controls"])
 
