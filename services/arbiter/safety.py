@@ -427,10 +427,10 @@ class FastController:
         self._last_t = sim_time_s
         scene = self.scene(plan, v, sim_time_s)
         obstacle_ahead = self._obstacle_ahead(scene)
-        plan_v = scene.plan_speed_mps
         if self.stop_memory.going(sim_time_s, cfg.stop_go_s) and not obstacle_ahead:
-            plan_v = max(plan_v, cfg.stop_go_speed_mps)
-            scene = dataclasses.replace(scene, plan_speed_mps=plan_v)
+            scene = dataclasses.replace(
+                scene, plan_speed_mps=max(scene.plan_speed_mps, cfg.stop_go_speed_mps)
+            )
         constraints = [
             c
             for c in (
@@ -439,7 +439,9 @@ class FastController:
                 red_light(scene),
                 stop_sign(scene, self.stop_memory),
                 idm_follow(scene),
-                plan_speed(scene, self.speed.accel(plan_v, v), obstacle_ahead),
+                plan_speed(
+                    scene, self.speed.accel(scene.plan_speed_mps, v), obstacle_ahead
+                ),
             )
             if c is not None
         ]

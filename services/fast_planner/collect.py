@@ -182,20 +182,20 @@ class Perturber:
         spell = self.spell
         if spell is not None and spell.hold_s is not None:
             if speed_mps < 0.1 and math.isinf(spell.until_t):
-                spell.until_t = t_s + spell.hold_s
-            if t_s < spell.until_t:
-                return Control(steer=control.steer, throttle=0.0, brake=1.0), True
-            self.spell = spell = None
-        if spell is not None and t_s >= spell.until_t:
-            self.spell = spell = None
+                spell.until_t = t_s + spell.hold_s  # standing: the hold begins
+            if t_s >= spell.until_t:
+                spell = None
+        elif spell is not None and t_s >= spell.until_t:
+            spell = None
         if spell is None:
-            self.spell = self._start(control, t_s, speed_mps, dt_s)
-            if self.spell is not None and self.spell.hold_s is not None:
-                return self.apply(control, t_s, speed_mps, dt_s)
-        if self.spell is None:
+            spell = self._start(control, t_s, speed_mps, dt_s)
+        self.spell = spell
+        if spell is None:
             return control, False
-        steer = float(np.clip(control.steer + self.spell.steer, -1.0, 1.0))
-        if self.spell.coast:
+        if spell.hold_s is not None:  # a stop spell: brake, the expert steers
+            return Control(steer=control.steer, throttle=0.0, brake=1.0), True
+        steer = float(np.clip(control.steer + spell.steer, -1.0, 1.0))
+        if spell.coast:
             return Control(steer=steer, throttle=0.0, brake=0.0), True
         return Control(
             steer=steer, throttle=control.throttle, brake=control.brake

@@ -29,6 +29,7 @@ from schemas.common import ActorKind
 from schemas.llm import Decision
 from services.slow_llm.decisions import DECISION_TABLE
 from services.slow_llm.encoder import (
+    LONG_STOP_S,
     Closing,
     Distance,
     Motion,
@@ -148,8 +149,9 @@ class _Reasoner:
             if s.stuck_queue:
                 parts.append(
                     f"{s.queue_ahead} more vehicle(s) stand in line in front of "
-                    f"it; they have not moved for over 40 s and nothing is ahead "
-                    f"for them to wait for: together a stationary obstruction "
+                    f"it; they have not moved for over {LONG_STOP_S:g} s and "
+                    f"nothing is ahead for them to wait for: together a stationary "
+                    f"obstruction "
                     f"about {s.blockage_length_m:g} m long."
                 )
             elif s.queue_ahead:
@@ -246,8 +248,8 @@ class _Reasoner:
         if self.scene.stuck_queue:
             return _Check(
                 True,
-                "safe, but the line in front has stood for over 40 s with no "
-                "junction or light ahead: it is not a queue that clears",
+                f"safe, but the line in front has stood for over {LONG_STOP_S:g} s "
+                "with no junction or light ahead: it is not a queue that clears",
             )
         if self.scene.queue_ahead or self.scene.red_light:
             return _Check(True, "safe; the queue or the light will clear by itself")
