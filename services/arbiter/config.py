@@ -130,6 +130,12 @@ class FastSafetyConfig(ServiceConfig):
         description="a red-light stop line nearer than the stopping distance at "
         "this deceleration is crossed rather than braked for",
     )
+    map_line_range_m: float = Field(
+        default=40.0,
+        ge=0.0,
+        description="within this distance the HD map's stop line of a light or "
+        "stop sign ahead replaces the planner's estimate of it (0: never)",
+    )
     stop_speed_mps: float = Field(
         default=0.1, ge=0.0, description="a full stop (Leaderboard 1.0 stop sign)"
     )
@@ -149,6 +155,19 @@ class FastSafetyConfig(ServiceConfig):
         "at stop_go_speed_mps at least, unless something is close ahead",
     )
     stop_go_speed_mps: float = Field(default=1.5, ge=0.0)
+    signal_go_after_s: float = Field(
+        default=2.0,
+        ge=0.0,
+        description="a car that stood this long at a red light sets off as after "
+        "a stop sign when the red clears (not where the route turns left)",
+    )
+    signal_commit_s: float = Field(
+        default=6.0,
+        ge=0.0,
+        description="... and does not obey that light again for this long: "
+        "pulling up to the line it loses its lamp from view, and a green lasts "
+        "longer",
+    )
     lookahead_s: float = Field(default=0.8, gt=0.0)
     lookahead_min_m: float = Field(default=3.5, gt=0.0)
     lookahead_max_m: float = Field(default=10.0, gt=0.0)

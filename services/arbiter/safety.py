@@ -12,17 +12,32 @@ earlier rule is the one reported:
    constant velocity 0.5-2 s ahead, lies on the path where the car could
    be by then: brake so as to stop before it (full brake when too close).
 3. ``red_light`` / ``red_light_brake`` — the planner's red-light
-   probability is above ``red_light_threshold``: stop at its predicted
-   stop line with IDM on the line, or brake when no line is given. A line
-   nearer than the stopping distance at ``too_late_decel_mps2`` is crossed.
+   probability is above ``red_light_threshold``: stop ``red_light_jam_m``
+   before the stop line, or brake when no line is known. The line is the
+   HD map's where the map has a light at the junction ahead (a
+   :class:`MapStopLine`), else the planner's estimate. A line nearer than
+   the stopping distance at ``too_late_decel_mps2`` is crossed. When a
+   red the car has stood at for ``signal_go_after_s`` clears, the
+   controller sets the car off as after a stop sign (below), until the
+   bumper is over the line or ``signal_commit_s`` have passed, except where
+   the route turns left there while a vehicle is seen coming the other
+   way (oncoming traffic has the way, and its light turns green too): a planner
+   that sees the green from a standstill often keeps standing (the
+   inertia of behaviour cloning). For ``signal_commit_s`` after that the
+   light is not obeyed again: pulling up to the line the car loses its
+   lamp from view, and a green lasts longer than that.
+   Where the map has a light at the junction ahead, a stop-sign reading
+   counts as a red (both are red and stand at the line), and where it has
+   a stop sign, a red reading counts as the sign.
 4. ``stop_sign`` / ``stop_sign_wait`` — the stop-sign probability is above
-   its threshold: stop fully at the line, stand ``stop_hold_s``, then go,
-   and ignore the sign for the next ``stop_release_m``. Going is the
-   controller's part: the network sees one frame and cannot know that the
-   car has already stood its time at the line (its plan keeps standing
-   there), so for ``stop_go_s`` after the stop the plan's speed is at least
-   ``stop_go_speed_mps`` unless an object is close ahead (every rule above
-   still brakes for what the car would meet).
+   its threshold: stop fully at the line (the map's, as for a light),
+   stand ``stop_hold_s``, then go, and ignore the sign for the next
+   ``stop_release_m``. Going is the controller's part: the network sees
+   one frame and cannot know that the car has already stood its time at
+   the line (its plan keeps standing there), so for ``stop_go_s`` after
+   the stop the plan's speed is at least ``stop_go_speed_mps`` unless an
+   object is close ahead (every rule above still brakes for what the car
+   would meet).
 5. ``idm_follow`` — IDM on the bumper gap to the first object on the path
    (services.driving.kinematics.idm_accel), keeping ``idm_jam_m`` to a
    leader and ``static_jam_m`` (room to steer round) to a standing object.
@@ -49,6 +64,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from schemas.common import ActorKind
+from schemas.llm import JunctionRule
 from schemas.planner import Plan
 from services.arbiter.config import FastSafetyConfig
 from services.arbiter.occupancy import Detections, EgoPath, Hit, occupancy
@@ -123,6 +140,19 @@ class Constraint:
 
 
 @dataclass(frozen=True)
+class MapStopLine:
+    """The HD map's stop line at the next junction, where a light or a stop
+    sign governs the car's lane there."""
+
+    rule: JunctionRule
+    """JunctionRule.SIGNAL or JunctionRule.STOP."""
+    gap_m: float
+    """Distance from the front bumper to the line, along the lane."""
+    turns_left: bool = False
+    """The route turns left at this junction."""
+
+
+@dataclass(frozen=True)
 class Scene:
     """Everything the rules look at in one tick."""
 
@@ -136,8 +166,18 @@ class Scene:
     red_light_prob: float
     stop_sign_prob: float
     stop_line_m: float | None
+    """The planner's estimate of the distance to the next stop line."""
     sim_time_s: float
     cfg: FastSafetyConfig
+    map_line: MapStopLine | None = None
+
+    def line_m(self, rule: JunctionRule) -> float | None:
+        """The stop line to stop at for a light (``SIGNAL``) or a stop sign
+        (``STOP``): the map's where it has one for that control ahead,
+        else the planner's estimate."""
+        if self.map_line is not None and self.map_line.rule is rule:
+            return self.map_line.gap_m
+        return self.stop_line_m
 
 
 @dataclass
@@ -153,9 +193,71 @@ class StopSignMemory:
 
     def going(self, sim_time_s: float, go_s: float) -> bool:
         """Within ``go_s`` after a completed full stop."""
-        return (
-            self.served_t_s is not None and 0.0 <= sim_time_s - self.served_t_s <= go_s
+        return _within(self.served_t_s, sim_time_s, go_s)
+
+
+@dataclass
+class LightMemory:
+    """What the controller remembers of a red light the car stands at."""
+
+    stood_s: float = 0.0
+    """How long the car has stood with the planner seeing red."""
+    cleared_t_s: float | None = None
+    """Sim time when a red it stood at long enough cleared."""
+
+    def update(
+        self,
+        scene: Scene,
+        dt_s: float,
+        cfg: FastSafetyConfig,
+    ) -> None:
+        """Count standing time at a red; note the moment it clears (before
+        a light on the map, unless the route turns left there across
+        oncoming traffic)."""
+        if scene.red_light_prob >= cfg.red_light_threshold:
+            standing = scene.speed_mps < cfg.standing_speed_mps
+            self.stood_s = self.stood_s + dt_s if standing else 0.0
+            return
+        line = scene.map_line
+        if (
+            self.stood_s >= cfg.signal_go_after_s
+            and line is not None
+            and line.rule is JunctionRule.SIGNAL
+            and not (line.turns_left and oncoming_vehicle(scene.det))
+        ):
+            self.cleared_t_s = scene.sim_time_s
+        self.stood_s = 0.0
+
+    def going(self, sim_time_s: float, go_s: float) -> bool:
+        """Within ``go_s`` after the red cleared."""
+        return _within(self.cleared_t_s, sim_time_s, go_s)
+
+
+ONCOMING_RANGE_M = 50.0
+ONCOMING_LATERAL_M = 12.0
+ONCOMING_YAW_RAD = math.radians(45.0)
+
+
+def oncoming_vehicle(det: Detections) -> bool:
+    """A vehicle ahead (standing or moving) that faces the car: traffic a
+    left turn must yield to."""
+    if len(det) == 0:
+        return False
+    x, y = det.xy[:, 0], det.xy[:, 1]
+    facing = np.abs((det.yaw - math.pi + math.pi) % (2 * math.pi) - math.pi)
+    return bool(
+        np.any(
+            np.isin(det.kind, (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))
+            & (x > 0.0)
+            & (x < ONCOMING_RANGE_M)
+            & (np.abs(y) < ONCOMING_LATERAL_M)
+            & (facing < ONCOMING_YAW_RAD)
         )
+    )
+
+
+def _within(start_s: float | None, sim_time_s: float, span_s: float) -> bool:
+    return start_s is not None and 0.0 <= sim_time_s - start_s <= span_s
 
 
 @dataclass(frozen=True)
@@ -257,12 +359,15 @@ def _line_accel(v: float, gap_m: float, jam_m: float, cfg: FastSafetyConfig) -> 
     return LINE_GAIN_PER_S * (allowed - v)
 
 
-def red_light(scene: Scene) -> Constraint | None:
-    """Stop at the line of a red (or stoppable yellow) light."""
+def red_light(scene: Scene, memory: LightMemory) -> Constraint | None:
+    """Stop at the line of a red (or stoppable yellow) light, unless the car
+    set off at that light's green within ``signal_commit_s``."""
     cfg, v = scene.cfg, scene.speed_mps
     if scene.red_light_prob < cfg.red_light_threshold:
         return None
-    line = scene.stop_line_m
+    if memory.going(scene.sim_time_s, cfg.signal_commit_s):
+        return None
+    line = scene.line_m(JunctionRule.SIGNAL)
     if line is None:
         return Constraint(
             Rule.RED_LIGHT_BRAKE,
@@ -287,7 +392,7 @@ def stop_sign(scene: Scene, memory: StopSignMemory) -> Constraint | None:
     if scene.stop_sign_prob < cfg.stop_sign_threshold:
         memory.standing_since_s = None
         return None
-    line = scene.stop_line_m
+    line = scene.line_m(JunctionRule.STOP)
     near = line is None or line < cfg.stop_near_line_m
     if v < cfg.stop_speed_mps and near:
         if memory.standing_since_s is None:
@@ -370,6 +475,7 @@ class FastController:
         )
         self.speed = SpeedTracker(c.longitudinal_pid)
         self.stop_memory = StopSignMemory()
+        self.light_memory = LightMemory()
         self._last_t: float | None = None
         self._obstacle_seen_s: float | None = None
 
@@ -378,6 +484,7 @@ class FastController:
         self.lateral.reset()
         self.speed.reset()
         self.stop_memory = StopSignMemory()
+        self.light_memory = LightMemory()
         self._last_t = None
         self._obstacle_seen_s = None
 
@@ -390,7 +497,13 @@ class FastController:
         seen = self._obstacle_seen_s
         return seen is not None and scene.sim_time_s - seen <= cfg.obstacle_memory_s
 
-    def scene(self, plan: Plan, speed_mps: float, sim_time_s: float) -> Scene:
+    def scene(
+        self,
+        plan: Plan,
+        speed_mps: float,
+        sim_time_s: float,
+        map_line: MapStopLine | None = None,
+    ) -> Scene:
         """The rules' view of one plan."""
         cfg = self.cfg
         det = Detections.from_rows(plan.objects, cfg.min_object_score)
@@ -403,6 +516,12 @@ class FastController:
             EGO_WIDTH_M / 2 + cfg.clearance_m,
             cfg.pedestrian_clearance_m - cfg.clearance_m,
         )
+        red, sign = plan.red_light_prob, plan.stop_sign_prob
+        if map_line is not None:
+            both = max(red, sign)
+            red, sign = (
+                (both, 0.0) if map_line.rule is JunctionRule.SIGNAL else (0.0, both)
+            )
         return Scene(
             speed_mps=max(speed_mps, 0.0),
             plan_speed_mps=min(
@@ -411,23 +530,40 @@ class FastController:
             det=det,
             now=hits[0],
             predicted=tuple(h for h in hits[1:] if h is not None),
-            red_light_prob=plan.red_light_prob,
-            stop_sign_prob=plan.stop_sign_prob,
+            red_light_prob=red,
+            stop_sign_prob=sign,
             stop_line_m=plan.stop_line_m,
             sim_time_s=sim_time_s,
             cfg=cfg,
+            map_line=map_line,
         )
 
-    def step(self, plan: Plan, speed_mps: float, sim_time_s: float) -> FastResult:
-        """The control for this tick's plan at the measured speed."""
+    def step(
+        self,
+        plan: Plan,
+        speed_mps: float,
+        sim_time_s: float,
+        map_line: MapStopLine | None = None,
+    ) -> FastResult:
+        """The control for this tick's plan at the measured speed, with the
+        map's stop line ahead where the arbiter has a map."""
         cfg = self.cfg
         v = max(speed_mps, 0.0)
+        dt = 0.0
         if self._last_t is not None and sim_time_s > self._last_t:
-            self.stop_memory.odometer_m += v * (sim_time_s - self._last_t)
+            dt = sim_time_s - self._last_t
+            self.stop_memory.odometer_m += v * dt
         self._last_t = sim_time_s
-        scene = self.scene(plan, v, sim_time_s)
+        scene = self.scene(plan, v, sim_time_s, map_line)
+        self.light_memory.update(scene, dt, cfg)
         obstacle_ahead = self._obstacle_ahead(scene)
-        if self.stop_memory.going(sim_time_s, cfg.stop_go_s) and not obstacle_ahead:
+        # off at a green: until the bumper is over the line, as standing at
+        # the line itself the car no longer sees its light
+        going = self.stop_memory.going(sim_time_s, cfg.stop_go_s) or (
+            self.light_memory.going(sim_time_s, cfg.signal_commit_s)
+            and map_line is not None
+        )
+        if going and not obstacle_ahead:
             scene = dataclasses.replace(
                 scene, plan_speed_mps=max(scene.plan_speed_mps, cfg.stop_go_speed_mps)
             )
@@ -436,7 +572,7 @@ class FastController:
             for c in (
                 emergency_gap(scene),
                 predicted_collision(scene),
-                red_light(scene),
+                red_light(scene, self.light_memory),
                 stop_sign(scene, self.stop_memory),
                 idm_follow(scene),
                 plan_speed(

@@ -172,11 +172,28 @@ def junction_ahead(
 def signal_ahead_within(town: Town, place: Placement, limit_m: float) -> bool:
     """Whether the car drives towards a signalised junction whose entry is at
     most ``limit_m`` ahead (not when it is already inside one)."""
+    ahead = control_line_ahead(town, place, limit_m)
+    return ahead is not None and ahead[0] is JunctionRule.SIGNAL
+
+
+def control_line_ahead(
+    town: Town, place: Placement, limit_m: float
+) -> tuple[JunctionRule, float] | None:
+    """The light or stop sign at the next junction and the distance (m, along
+    the lanes from the placed point) to its stop line, where that line is at
+    most ``limit_m`` ahead; None at a priority junction or inside one.
+
+    The fast controller stops at this line (HD-map stop lines, as map-based
+    stacks do) rather than at the planner's estimate of it, which drifts
+    forward once the line is under the bonnet."""
     ahead = junction_ahead(town, place, limit_m=limit_m)
     if ahead is None or ahead[1] is None:
-        return False
-    junction_id, approach, _ = ahead
-    return junction_rule(town, junction_id, approach) is JunctionRule.SIGNAL
+        return None
+    junction_id, approach, distance = ahead
+    rule = junction_rule(town, junction_id, approach)
+    if rule in (JunctionRule.SIGNAL, JunctionRule.STOP):
+        return rule, distance
+    return None
 
 
 def junction_rule(town: Town, junction_id: int, approach: Lane | None) -> JunctionRule:

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from schemas.arbiter import ArbiterState, DecisionRecord, Mode
+from schemas.common import NavCommand
 from schemas.llm import Decision, DecisionReply, ReasoningTrace, SceneQuery
 from schemas.planner import OBJECT_COLUMNS, Plan
 from schemas.sim import (
@@ -68,11 +69,19 @@ from services.arbiter.modes import (
     SlowStatus,
     next_mode,
 )
-from services.arbiter.safety import FastController, FastResult, Rule
+from services.arbiter.safety import (
+    HALF_LENGTH_M,
+    FastController,
+    FastResult,
+    MapStopLine,
+    Rule,
+)
 from services.arbiter.scene import (
+    Placement,
     PoseFilter,
     RouteProgress,
     build_query,
+    control_line_ahead,
     locate,
     next_command,
     signal_ahead_within,
@@ -93,6 +102,8 @@ _log = get_logger("arbiter")
 
 SOURCE = "arbiter"
 MAX_AGE_S = 999.0
+TURN_WITHIN_M = 25.0
+"""A route command this far past a stop line is the turn at its junction."""
 """Plan age reported when there is no plan at all (messages carry no inf)."""
 DEFER_GRACE_S = 1.0
 """Declared wait beyond the query deadline, for the real command to arrive."""
@@ -230,8 +241,14 @@ class ArbiterService:
         route_xy = np.asarray(frame.route_xy_m)
         self._route_at = self.progress.update(route_xy, pose[0], pose[1])
         age = MAX_AGE_S if plan is None else max(t - plan.sim_time_s, 0.0)
+        place = locate(route.town, *pose) if route.town is not None else None
         fast = (
-            self.fast.step(self._tracked(plan, pose), frame.speed_mps, t)
+            self.fast.step(
+                self._tracked(plan, pose),
+                frame.speed_mps,
+                t,
+                self._map_line(route.town, place, frame),
+            )
             if plan is not None
             else None
         )
@@ -244,7 +261,8 @@ class ArbiterService:
             and fast.rule is Rule.PLAN_STOP
             and frame.speed_mps < cfg.handoff.held_speed_mps
             and route.town is not None
-            and self._signal_near(route.town, pose),
+            and place is not None
+            and signal_ahead_within(route.town, place, cfg.handoff.signal_stall_m),
             dt,
             cfg.handoff.signal_stall_s,
         )
@@ -535,11 +553,26 @@ class ArbiterService:
             self._drop_query(self.handoff.reason)
             self._end_record(f"cancelled: {self.handoff.reason}")
 
-    def _signal_near(self, town: Town, pose: tuple[float, float, float]) -> bool:
-        place = locate(town, *pose)
-        return place is not None and signal_ahead_within(
-            town, place, self.cfg.handoff.signal_stall_m
+    def _map_line(
+        self, town: Town | None, place: Placement | None, frame: SensorFrame
+    ) -> MapStopLine | None:
+        """The map's stop line ahead of the bumper, for the fast controller
+        (none once the bumper is past it: the planner's estimate rules there),
+        and whether the route turns left at that junction."""
+        limit = self.cfg.fast.map_line_range_m
+        if town is None or place is None or limit <= 0.0:
+            return None
+        ahead = control_line_ahead(town, place, limit + HALF_LENGTH_M)
+        if ahead is None or ahead[1] < HALF_LENGTH_M:
+            return None
+        gap = ahead[1] - HALF_LENGTH_M
+        command, distance = next_command(
+            np.asarray(frame.route_xy_m),
+            np.asarray(frame.route_commands),
+            *self._route_at,
         )
+        turns_left = command is NavCommand.LEFT and distance <= gap + TURN_WITHIN_M
+        return MapStopLine(ahead[0], gap, turns_left)
 
     def _send_query(
         self,

@@ -86,6 +86,10 @@ COVER_EXCESS_M = 0.1
 """Footprint circles cover whole boxes, corners too, sticking out this much."""
 
 
+SIGNAL_STOPS = ("yellow light", "red light")
+"""Reasons of a stop for a light (indexed by: is it red)."""
+
+
 @dataclass(frozen=True)
 class ExpertConfig:
     """Driving style of the expert; every margin it keeps is named here."""
@@ -95,6 +99,13 @@ class ExpertConfig:
     headway_s: float = 1.3
     jam_m: float = 3.0
     """Bumper gap kept when stopped behind something [m]."""
+    line_jam_m: float = 0.5
+    """Bumper gap to a stop line it stops at (a stop sign, a yield) [m]."""
+    signal_jam_m: float = 2.5
+    """Bumper gap to the line of a red light: lamps stand beside the line and
+    show their colour within 60 degrees of the way they face, so a car
+    further forward no longer sees its own light change (the planner it
+    teaches must see that to set off) [m]."""
     static_jam_m: float = 8.0
     """Bumper gap kept behind a static blocker, room to steer around it [m]."""
     head_on_jam_m: float = 10.0
@@ -411,7 +422,8 @@ class Expert:
             lead_v = min(hit.speed_along_mps, 0.0)
             reason = f"facing {blocker}"
         if stop_gap < gap:
-            gap, lead_v, jam, reason = stop_gap, 0.0, 0.5, why
+            gap, lead_v, reason = stop_gap, 0.0, why
+            jam = cfg.signal_jam_m if why in SIGNAL_STOPS else cfg.line_jam_m
         acc = float(
             idm_accel(
                 np.array([v]),
@@ -655,9 +667,7 @@ class Expert:
                 time_left_s=signal_time_left_s(town.signal_groups[group], t, state),
                 cfg=rules,
             ):
-                return max(front, 0.0), (
-                    "red light" if state == int(SignalState.RED) else "yellow light"
-                )
+                return max(front, 0.0), SIGNAL_STOPS[state == int(SignalState.RED)]
         if approach in town.stop_of_lane:
             if approach not in self.stopped_at and stopped_at_line(v, front):
                 self.stopped_at[approach] = t

@@ -9,20 +9,24 @@ import numpy as np
 import pytest
 
 from schemas.common import ActorKind
+from schemas.llm import JunctionRule
 from services.arbiter.config import FastSafetyConfig
-from services.arbiter.safety import FastController, FastResult, Rule
+from services.arbiter.safety import FastController, FastResult, MapStopLine, Rule
 from services.driving.kinematics import EGO_LENGTH_M
 from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad
 
 CFG = FastSafetyConfig()
 
 
-def drive(road: StraightRoad, seconds: float, flags=None) -> list[FastResult]:
+def drive(
+    road: StraightRoad, seconds: float, flags=None, map_line=None
+) -> list[FastResult]:
     ctl = FastController(CFG)
     out = []
     for _ in range(round(seconds / 0.05)):
         plan = road.plan(**(flags(road) if flags else {}))
-        result = ctl.step(plan, road.ego.v, road.t)
+        line = map_line(road) if map_line else None
+        result = ctl.step(plan, road.ego.v, road.t, line)
         road.step(result.actuation)
         out.append(result)
     return out
@@ -120,6 +124,112 @@ def test_stops_at_a_red_light_at_its_stop_line_then_goes_on_green() -> None:
     # before the line, far enough back that the lamp beside it stays in view
     assert 1.5 < line - road2.ego.front_x < 3.5
     assert road.ego.front_x > line + 5.0  # went on when it turned green
+
+
+def drifting_line(road: StraightRoad) -> dict:
+    """A planner that sees red and always puts the line 3 m ahead of the
+    bumper (its estimate once the painted line is under the bonnet)."""
+    return {"red_light_prob": 0.95, "stop_line_x": road.ego.front_x + 3.0}
+
+
+def test_a_red_light_stops_at_the_maps_line_not_at_a_drifting_estimate() -> None:
+    line = 60.0
+
+    def at_map_line(road: StraightRoad) -> MapStopLine | None:
+        gap = line - road.ego.front_x
+        return MapStopLine(JunctionRule.SIGNAL, gap) if gap >= 0.0 else None
+
+    drifting = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
+    drive(drifting, 25.0, drifting_line)
+    assert drifting.ego.front_x > line  # the estimate alone creeps over the line
+    mapped = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
+    results = drive(mapped, 25.0, drifting_line, at_map_line)
+    assert mapped.ego.v < 0.05
+    assert 1.5 < line - mapped.ego.front_x < 3.5
+    assert results[-1].rule is Rule.RED_LIGHT and results[-1].traffic_stop
+
+
+def map_line_at(line: float, rule: JunctionRule):
+    def at(road: StraightRoad) -> MapStopLine | None:
+        gap = line - road.ego.front_x
+        return MapStopLine(rule, gap) if 0.0 <= gap <= 40.0 else None
+
+    return at
+
+
+def test_the_map_says_which_red_device_governs_the_junction() -> None:
+    """A stop-sign reading before a light on the map holds the car like a red;
+    a red reading before a stop sign on the map is a full stop, then go."""
+    line = 60.0
+
+    def sign_seen(road: StraightRoad) -> dict:
+        return {"stop_sign_prob": 0.9 if line - road.ego.front_x >= 0 else 0.0}
+
+    at_light = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
+    results = drive(at_light, 25.0, sign_seen, map_line_at(line, JunctionRule.SIGNAL))
+    assert at_light.ego.v < 0.05 and 1.5 < line - at_light.ego.front_x < 3.5
+    assert results[-1].rule is Rule.RED_LIGHT
+
+    at_sign = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
+    results = drive(
+        at_sign, 25.0, red_until(99.0, line), map_line_at(line, JunctionRule.STOP)
+    )
+    assert Rule.STOP_SIGN_WAIT in {r.rule for r in results}
+    assert at_sign.ego.front_x > line + 20.0
+
+
+def hesitant_at_green(t_green: float, line: float):
+    """Red until ``t_green``; a planner that, standing, keeps its plan standing
+    when the light turns green, and that reads red again within 1 m of the
+    line, where the lamp beside it is out of view."""
+
+    def flags(road: StraightRoad) -> dict:
+        ahead = line - road.ego.front_x
+        red = ((road.t < t_green and ahead <= 40.0) or ahead < 1.0) and ahead >= 0.0
+        standing = road.ego.v < 0.5 and 0.0 <= ahead <= 6.0
+        return {
+            "red_light_prob": 0.95 if red else 0.02,
+            "stop_line_x": line,
+            "plan_speed_mps": 0.0 if standing else None,
+        }
+
+    return flags
+
+
+@pytest.mark.parametrize(
+    ("turns_left", "oncoming", "map_known", "sets_off"),
+    [
+        (False, False, True, True),
+        (False, True, True, True),
+        (True, False, True, True),
+        (True, True, True, False),
+        (False, False, False, False),
+    ],
+)
+def test_when_a_red_it_stood_at_clears_the_controller_sets_the_car_off(
+    turns_left: bool, oncoming: bool, map_known: bool, sets_off: bool
+) -> None:
+    line = 60.0
+
+    def at_map_line(road: StraightRoad) -> MapStopLine | None:
+        gap = line - road.ego.front_x
+        if not map_known or gap < 0.0:
+            return None
+        return MapStopLine(JunctionRule.SIGNAL, gap, turns_left=turns_left)
+
+    road = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
+    if oncoming:  # a car waiting at its own red across the junction
+        road.bodies.append(Body(line + 25.0, 3.5, math.pi, 0.0))
+    results = drive(road, 40.0, hesitant_at_green(25.0, line), at_map_line)
+    assert Rule.RED_LIGHT in {r.rule for r in results[:500]}
+    if sets_off:
+        # off the standstill, the planner's own plan takes over again
+        assert road.ego.front_x > line + 20.0
+    else:
+        # no map, or a left turn with oncoming traffic (it has the way): the planner's
+        # standing plan holds it, as a stall for the handoff to see
+        assert road.ego.v < 0.05 and road.ego.front_x < line
+        assert results[-1].rule is Rule.PLAN_STOP and results[-1].obstacle_hold
 
 
 def test_red_light_without_a_predicted_line_brakes_at_once() -> None:

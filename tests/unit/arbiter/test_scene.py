@@ -14,6 +14,7 @@ from services.arbiter.scene import (
     RouteProgress,
     adjacent_lanes,
     build_query,
+    control_line_ahead,
     junction_ahead,
     lane_count,
     next_command,
@@ -109,6 +110,25 @@ def test_a_signalised_entry_close_ahead_is_told_from_a_far_or_unsignalised_one(
     assert not signal_ahead_within(town01, near_stop, 15.0)
     connector = next(ln for ln in town01.lanes if ln.is_connector)
     assert not signal_ahead_within(town01, Placement(connector, 1.0, 0.0), 15.0)
+
+
+def test_the_stop_line_of_a_light_or_a_stop_sign_ahead_from_the_map(
+    town01: Town,
+) -> None:
+    town02 = town_from_map(map_data(load_town("town02")))
+    lane = town02.lanes[min(town02.signal_of_lane)]
+    end = lane.stop_s_m if lane.stop_s_m is not None else lane.length
+    rule, gap = control_line_ahead(town02, Placement(lane, end - 12.5, 0.0), 40.0)
+    assert rule is JunctionRule.SIGNAL and gap == pytest.approx(12.5)
+    assert control_line_ahead(town02, Placement(lane, end - 12.5, 0.0), 10.0) is None
+    stop_lane = town01.lanes[min(town01.stop_of_lane)]
+    stop_end = stop_lane.stop_s_m or stop_lane.length
+    rule, gap = control_line_ahead(
+        town01, Placement(stop_lane, stop_end - 7.0, 0.0), 40.0
+    )
+    assert rule is JunctionRule.STOP and gap == pytest.approx(7.0)
+    connector = next(ln for ln in town01.lanes if ln.is_connector)
+    assert control_line_ahead(town01, Placement(connector, 1.0, 0.0), 40.0) is None
 
 
 def test_far_junctions_are_not_ahead(town01: Town) -> None:
