@@ -161,6 +161,12 @@ class FastSafetyConfig(ServiceConfig):
         description="a car that stood this long at a red light sets off as after "
         "a stop sign when the red clears (not where the route turns left)",
     )
+    signal_clear_s: float = Field(
+        default=0.5,
+        ge=0.0,
+        description="a red counts as cleared once the planner has not seen it "
+        "for this long (a red misread for a frame or two is no green)",
+    )
     signal_commit_s: float = Field(
         default=6.0,
         ge=0.0,

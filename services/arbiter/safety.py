@@ -17,7 +17,8 @@ earlier rule is the one reported:
    HD map's where the map has a light at the junction ahead (a
    :class:`MapStopLine`), else the planner's estimate. A line nearer than
    the stopping distance at ``too_late_decel_mps2`` is crossed. When a
-   red the car has stood at for ``signal_go_after_s`` clears, the
+   red the car has stood at for ``signal_go_after_s`` clears (stays
+   below the threshold for ``signal_clear_s``), the
    controller sets the car off as after a stop sign (below), until the
    bumper is over the line or ``signal_commit_s`` have passed, except where
    the route turns left there while a vehicle is seen coming the other
@@ -202,6 +203,8 @@ class LightMemory:
 
     stood_s: float = 0.0
     """How long the car has stood with the planner seeing red."""
+    clear_since_s: float | None = None
+    """Since when the planner has not seen red (None: it sees red)."""
     cleared_t_s: float | None = None
     """Sim time when a red it stood at long enough cleared."""
 
@@ -211,12 +214,19 @@ class LightMemory:
         dt_s: float,
         cfg: FastSafetyConfig,
     ) -> None:
-        """Count standing time at a red; note the moment it clears (before
-        a light on the map, unless the route turns left there across
-        oncoming traffic)."""
+        """Count standing time at a red; note the moment it has stayed clear
+        for ``signal_clear_s`` (a red misread for a frame or two is no
+        green), before a light on the map, unless the route turns left
+        there across oncoming traffic."""
+        t = scene.sim_time_s
         if scene.red_light_prob >= cfg.red_light_threshold:
             standing = scene.speed_mps < cfg.standing_speed_mps
             self.stood_s = self.stood_s + dt_s if standing else 0.0
+            self.clear_since_s = None
+            return
+        if self.clear_since_s is None:
+            self.clear_since_s = t
+        if t - self.clear_since_s < cfg.signal_clear_s:
             return
         line = scene.map_line
         if (
@@ -225,7 +235,7 @@ class LightMemory:
             and line.rule is JunctionRule.SIGNAL
             and not (line.turns_left and oncoming_vehicle(scene.det))
         ):
-            self.cleared_t_s = scene.sim_time_s
+            self.cleared_t_s = t
         self.stood_s = 0.0
 
     def going(self, sim_time_s: float, go_s: float) -> bool:

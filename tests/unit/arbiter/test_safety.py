@@ -232,6 +232,22 @@ def test_when_a_red_it_stood_at_clears_the_controller_sets_the_car_off(
         assert results[-1].rule is Rule.PLAN_STOP and results[-1].obstacle_hold
 
 
+def test_a_red_misread_for_a_moment_does_not_set_the_car_off() -> None:
+    line = 60.0
+    steady = hesitant_at_green(99.0, line)
+
+    def flicker(road: StraightRoad) -> dict:
+        flags = steady(road)
+        if 20.0 <= road.t < 20.2:  # four frames without red
+            flags["red_light_prob"] = 0.02
+        return flags
+
+    road = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
+    results = drive(road, 30.0, flicker, map_line_at(line, JunctionRule.SIGNAL))
+    assert road.ego.v < 0.05 and 1.5 < line - road.ego.front_x < 3.5
+    assert results[-1].rule is Rule.RED_LIGHT
+
+
 def test_red_light_without_a_predicted_line_brakes_at_once() -> None:
     road = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
     ctl = FastController(CFG)
