@@ -201,8 +201,9 @@ class HandoffConfig(ServiceConfig):
         default=90.0,
         gt=0.0,
         description=(
-            "... for at most this long (longer than any red phase of the towns' "
-            "signal cycles); standing longer, the planner has stalled"
+            "... while the car has stood there for at most this long, through "
+            "the light's phases (longer than any red phase of the towns' signal "
+            "cycles); standing longer, a standing plan is a stalled planner"
         ),
     )
 

@@ -52,17 +52,21 @@ __all__ = [
 
 @dataclass
 class SignalWait:
-    """How long the car has stood before a signalised junction with a plan
-    that stands. Up to a limit longer than any red phase that is waiting
-    for the light; beyond it the planner has stalled (at a green it no
-    longer sees, say), and the stop counts as a protective stop."""
+    """How long the car has stood before a signalised junction, whatever
+    held it meanwhile (the red, or a plan that stands at the green). Up to
+    a limit longer than any red phase that is waiting for the light; beyond
+    it a plan that stands is a stalled planner (at a green it does not
+    dare, say), and the stop counts as a protective stop."""
 
     waited_s: float = 0.0
 
-    def update(self, standing_at_signal: bool, dt_s: float, limit_s: float) -> bool:
-        """True while the stop still counts as waiting for the light."""
+    def update(
+        self, standing_at_signal: bool, plan_stands: bool, dt_s: float, limit_s: float
+    ) -> bool:
+        """True while a plan that stands (``plan_stands``: the rule that holds
+        the car is the plan's own stop) still counts as waiting for the light."""
         self.waited_s = self.waited_s + dt_s if standing_at_signal else 0.0
-        return standing_at_signal and self.waited_s <= limit_s
+        return standing_at_signal and plan_stands and self.waited_s <= limit_s
 
 
 class SlowStatus(enum.StrEnum):

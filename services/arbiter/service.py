@@ -256,13 +256,15 @@ class ArbiterService:
         if held and plan is not None:
             route.memory.observe(t, np.asarray(plan.objects), pose)
         answer = self._answer_due(frame, fast)
+        # standing before a light: waiting for it for as long as a red phase
+        # lasts, whatever holds the car meanwhile (the light, or a plan that
+        # stands at its green); standing longer, the planner has stalled
         at_signal = self.signal_wait.update(
-            fast is not None
-            and fast.rule is Rule.PLAN_STOP
-            and frame.speed_mps < cfg.handoff.held_speed_mps
+            frame.speed_mps < cfg.handoff.held_speed_mps
             and route.town is not None
             and place is not None
             and signal_ahead_within(route.town, place, cfg.handoff.signal_stall_m),
+            fast is not None and fast.rule is Rule.PLAN_STOP,
             dt,
             cfg.handoff.signal_stall_s,
         )

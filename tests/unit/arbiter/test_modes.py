@@ -348,7 +348,20 @@ def test_safe_stop_forgets_the_stop_timer() -> None:
 
 def test_a_standing_plan_at_a_signal_waits_for_the_light_only_so_long() -> None:
     wait = SignalWait()
-    assert all(wait.update(True, 0.05, 90.0) for _ in range(1800))  # 90 s
-    assert not wait.update(True, 0.05, 90.0)  # standing longer: stalled
-    assert not wait.update(False, 0.05, 90.0)  # moved on: the clock restarts
-    assert wait.update(True, 0.05, 90.0)
+    assert all(wait.update(True, True, 0.05, 90.0) for _ in range(1800))  # 90 s
+    assert not wait.update(True, True, 0.05, 90.0)  # standing longer: stalled
+    assert not wait.update(False, True, 0.05, 90.0)  # moved on: the clock restarts
+    assert wait.update(True, True, 0.05, 90.0)
+
+
+def test_the_wait_at_a_signal_runs_on_through_its_red_phases() -> None:
+    """A car that stands through red and green alike, its plan standing at
+    every green, has stalled once it has stood longer than a red lasts."""
+    wait = SignalWait()
+    greens = []
+    for _ in range(5):  # 5 cycles: 30 s of red held by the light, 20 s of green
+        reds = [wait.update(True, False, 0.05, 90.0) for _ in range(600)]
+        assert not any(reds)  # the light holds the car: not the plan's wait
+        greens.append([wait.update(True, True, 0.05, 90.0) for _ in range(400)])
+    assert all(greens[0])  # at the first green the car has stood 30-50 s
+    assert not any(greens[-1])  # by the last it has stood over 200 s
