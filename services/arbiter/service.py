@@ -71,6 +71,8 @@ from services.arbiter.modes import (
 )
 from services.arbiter.safety import (
     HALF_LENGTH_M,
+    TRAFFIC_RULES,
+    Constraint,
     FastController,
     FastResult,
     MapStopLine,
@@ -182,6 +184,7 @@ class ArbiterService:
         self.last_tick = -1
         self._last_t = 0.0
         self._route_at: tuple[int, float] = (0, 0.0)
+        self._line: MapStopLine | None = None
         self._asked_holder: tuple[tuple[float, float] | None, float] = (None, 0.0)
         self._towns: dict[tuple[str, int], Town] = {}
         self.counters = {
@@ -242,13 +245,9 @@ class ArbiterService:
         self._route_at = self.progress.update(route_xy, pose[0], pose[1])
         age = MAX_AGE_S if plan is None else max(t - plan.sim_time_s, 0.0)
         place = locate(route.town, *pose) if route.town is not None else None
+        self._line = self._map_line(route.town, place, frame)
         fast = (
-            self.fast.step(
-                self._tracked(plan, pose),
-                frame.speed_mps,
-                t,
-                self._map_line(route.town, place, frame),
-            )
+            self.fast.step(self._tracked(plan, pose), frame.speed_mps, t, self._line)
             if plan is not None
             else None
         )
@@ -555,6 +554,15 @@ class ArbiterService:
             self._drop_query(self.handoff.reason)
             self._end_record(f"cancelled: {self.handoff.reason}")
 
+    def _traffic(self, fast: FastResult) -> Constraint | None:
+        """The fast controller's light or stop-sign constraint, where the map
+        has that light or sign ahead (a manoeuvre in the oncoming lane is not
+        stopped by a light the map does not have)."""
+        if self._line is None:
+            return None
+        held = [c for c in fast.constraints if c.rule in TRAFFIC_RULES]
+        return min(held, key=lambda c: c.accel_mps2) if held else None
+
     def _map_line(
         self, town: Town | None, place: Placement | None, frame: SensorFrame
     ) -> MapStopLine | None:
@@ -662,7 +670,7 @@ class ArbiterService:
             return BRAKE, "safe_stop", 0.0
         if mode is Mode.SLOW_EXEC and self.slow.run is not None:
             result: SlowResult = self.slow.step(
-                plan, pose, frame.speed_mps, frame.sim_time_s
+                plan, pose, frame.speed_mps, frame.sim_time_s, self._traffic(fast)
             )
             if result.status is not SlowStatus.RUNNING:
                 self.slow_status, self.slow_reason = result.status, result.reason

@@ -13,7 +13,10 @@ A decision names a manoeuvre of ``services.slow_llm.decisions.DECISION_TABLE``
   own cap, with the relaxed clearances of :class:`SlowSafetyConfig`, but
   with the fast controller's collision rules (``emergency_gap``,
   ``predicted_collision``, ``idm_follow``) on that path, so it always
-  brakes for a predicted collision within its horizon;
+  brakes for a predicted collision within its horizon, and the fast
+  controller's light and stop-sign rules where the map has a light or a
+  sign at the junction ahead (a PROCEED through a junction stops at its
+  red);
 - moves into another lane only while that lane is perceived clear: for an
   overtake, no oncoming object may reach the point where the car is back
   in its lane before the pass is over plus ``pass_gap_s``; until the car
@@ -398,8 +401,12 @@ class SlowController:
         pose: tuple[float, float, float],
         speed_mps: float,
         sim_time_s: float,
+        traffic: Constraint | None = None,
     ) -> SlowResult:
-        """The control for this tick, and whether the decision is over."""
+        """The control for this tick, and whether the decision is over.
+
+        ``traffic`` is the fast controller's light or stop-sign constraint
+        at a junction the map has one at: a manoeuvre obeys it too."""
         run = self.run
         v = max(speed_mps, 0.0)
         if run is None:
@@ -549,8 +556,10 @@ class SlowController:
         if v_cap <= 0.0:
             tracked = min(tracked, -1.0)
         constraints.append(Constraint(Rule.PLAN_SPEED, tracked))
+        if traffic is not None:
+            constraints.append(traffic)
         chosen = binding(constraints)
-        if chosen.rule in COLLISION_RULES:
+        if chosen.rule in COLLISION_RULES or chosen is traffic:
             rule = f"slow_{chosen.rule.value}"
         if run.phase is Phase.MOVE:
             stuck = chosen.rule in COLLISION_RULES and v < 0.1 and v_cap > 0.0

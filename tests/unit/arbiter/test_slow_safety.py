@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from schemas.common import ActorKind
-from schemas.llm import Decision
+from schemas.llm import Decision, JunctionRule
 from schemas.sim import LaneMarking
-from services.arbiter.config import SlowSafetyConfig
+from services.arbiter.config import FastSafetyConfig, SlowSafetyConfig
 from services.arbiter.modes import SlowStatus
+from services.arbiter.safety import FastController, MapStopLine, Rule
 from services.arbiter.slow_safety import SlowController, offset_profile
 from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad, straight_town
 
@@ -38,6 +39,7 @@ def execute(
     holder: Body | None,
     seconds: float = 30.0,
     town=None,
+    traffic=None,
 ) -> Log:
     town = town or straight_town()
     e = road.ego
@@ -55,7 +57,8 @@ def execute(
     assert error == ""
     log = Log()
     for _ in range(round(seconds / 0.05)):
-        result = ctl.step(road.plan(), (e.x, e.y, e.yaw), e.v, road.t)
+        held = traffic(road) if traffic else None
+        result = ctl.step(road.plan(), (e.x, e.y, e.yaw), e.v, road.t, held)
         road.step(result.actuation)
         log.ticks += 1
         log.max_speed = max(log.max_speed, e.v)
@@ -169,6 +172,25 @@ def test_proceed_still_brakes_for_a_pedestrian_stepping_in() -> None:
         "slow_idm_follow",
     } & log.rules
     assert log.max_speed <= 4.0 + 0.05  # PROCEED's own cap
+
+
+def test_proceed_stops_at_a_red_light_the_map_has() -> None:
+    """The fast controller's red-light constraint binds a manoeuvre too."""
+    line = 20.0
+    fast = FastController(FastSafetyConfig())
+
+    def red_ahead(road: StraightRoad):
+        gap = line - road.ego.front_x
+        at = MapStopLine(JunctionRule.SIGNAL, gap) if gap >= 0 else None
+        plan = road.plan(red_light_prob=0.95)
+        result = fast.step(plan, road.ego.v, road.t, at)
+        held = [c for c in result.constraints if c.rule is Rule.RED_LIGHT]
+        return held[0] if held else None
+
+    road = StraightRoad(ego=Ego(x=0.0), plan_speed_mps=0.0)
+    log = execute(road, Decision.PROCEED, holder=None, seconds=20.0, traffic=red_ahead)
+    assert "slow_red_light" in log.rules
+    assert road.ego.v < 0.05 and 1.5 < line - road.ego.front_x < 3.5
 
 
 def test_creep_is_slow_and_completes_after_a_few_metres() -> None:
