@@ -28,9 +28,8 @@ earlier rule is the one reported:
    light is not obeyed again: pulling up to the line the car loses its
    lamp from view, and a green lasts longer than that.
    Where the map has a light at the junction ahead, a stop-sign reading
-   counts as a red (both are red and stand at the line), where it has a
-   stop sign, a red reading counts as the sign, and where it has neither
-   within range, both readings are ignored.
+   counts as a red (both are red and stand at the line), and where it has
+   a stop sign, a red reading counts as the sign.
 4. ``stop_sign`` / ``stop_sign_wait`` — the stop-sign probability is above
    its threshold: stop fully at the line (the map's, as for a light),
    stand ``stop_hold_s``, then go, and ignore the sign for the next
@@ -39,8 +38,7 @@ earlier rule is the one reported:
    the line (its plan keeps standing there), so for ``stop_go_s`` after
    the stop the plan's speed is at least ``stop_go_speed_mps`` unless an
    object is close ahead (every rule above still brakes for what the car
-   would meet). Likewise a car that has stood ``stop_hold_s`` short of
-   the line (a plan that stops before it) is moved up to it.
+   would meet).
 5. ``idm_follow`` — IDM on the bumper gap to the first object on the path
    (services.driving.kinematics.idm_accel), keeping ``idm_jam_m`` to a
    leader and ``static_jam_m`` (room to steer round) to a standing object.
@@ -145,19 +143,14 @@ class Constraint:
 @dataclass(frozen=True)
 class MapStopLine:
     """The HD map's stop line at the next junction, where a light or a stop
-    sign governs the car's lane there; ``NO_LINE`` where the map has
-    neither within range (readings of a light or sign are then ignored)."""
+    sign governs the car's lane there."""
 
     rule: JunctionRule
-    """JunctionRule.SIGNAL, JunctionRule.STOP, or JunctionRule.NONE."""
+    """JunctionRule.SIGNAL or JunctionRule.STOP."""
     gap_m: float
     """Distance from the front bumper to the line, along the lane."""
     turns_left: bool = False
     """The route turns left at this junction."""
-
-
-NO_LINE = MapStopLine(JunctionRule.NONE, math.inf)
-"""The map has no light or stop sign ahead within range."""
 
 
 @dataclass(frozen=True)
@@ -198,9 +191,6 @@ class StopSignMemory:
     served_t_s: float | None = None
     """Sim time when the last full stop was completed."""
     standing_since_s: float | None = None
-    short_since_s: float | None = None
-    """Since when the car has stood short of the sign's line, until it is
-    near the line (None: it is near, or sees no sign)."""
 
     def going(self, sim_time_s: float, go_s: float) -> bool:
         """Within ``go_s`` after a completed full stop."""
@@ -410,14 +400,10 @@ def stop_sign(scene: Scene, memory: StopSignMemory) -> Constraint | None:
             return None
         memory.served_at_m = None
     if scene.stop_sign_prob < cfg.stop_sign_threshold:
-        memory.standing_since_s = memory.short_since_s = None
+        memory.standing_since_s = None
         return None
     line = scene.line_m(JunctionRule.STOP)
     near = line is None or line < cfg.stop_near_line_m
-    if near:
-        memory.short_since_s = None
-    elif v < cfg.stop_speed_mps and memory.short_since_s is None:
-        memory.short_since_s = t  # kept while it is moved up to the line
     if v < cfg.stop_speed_mps and near:
         if memory.standing_since_s is None:
             memory.standing_since_s = t
@@ -543,12 +529,9 @@ class FastController:
         red, sign = plan.red_light_prob, plan.stop_sign_prob
         if map_line is not None:
             both = max(red, sign)
-            if map_line.rule is JunctionRule.SIGNAL:
-                red, sign = both, 0.0
-            elif map_line.rule is JunctionRule.STOP:
-                red, sign = 0.0, both
-            else:
-                red = sign = 0.0
+            red, sign = (
+                (both, 0.0) if map_line.rule is JunctionRule.SIGNAL else (0.0, both)
+            )
         return Scene(
             speed_mps=max(speed_mps, 0.0),
             plan_speed_mps=min(
@@ -586,15 +569,9 @@ class FastController:
         obstacle_ahead = self._obstacle_ahead(scene)
         # off at a green: until the bumper is over the line, as standing at
         # the line itself the car no longer sees its light
-        short = self.stop_memory.short_since_s
-        going = (
-            self.stop_memory.going(sim_time_s, cfg.stop_go_s)
-            or (short is not None and sim_time_s - short >= cfg.stop_hold_s)
-            or (
-                self.light_memory.going(sim_time_s, cfg.signal_commit_s)
-                and map_line is not None
-                and map_line.rule is JunctionRule.SIGNAL
-            )
+        going = self.stop_memory.going(sim_time_s, cfg.stop_go_s) or (
+            self.light_memory.going(sim_time_s, cfg.signal_commit_s)
+            and map_line is not None
         )
         if going and not obstacle_ahead:
             scene = dataclasses.replace(

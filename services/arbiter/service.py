@@ -71,7 +71,6 @@ from services.arbiter.modes import (
 )
 from services.arbiter.safety import (
     HALF_LENGTH_M,
-    NO_LINE,
     TRAFFIC_RULES,
     Constraint,
     FastController,
@@ -559,7 +558,7 @@ class ArbiterService:
         """The fast controller's light or stop-sign constraint, where the map
         has that light or sign ahead (a manoeuvre in the oncoming lane is not
         stopped by a light the map does not have)."""
-        if self._line is None or self._line is NO_LINE:
+        if self._line is None:
             return None
         held = [c for c in fast.constraints if c.rule in TRAFFIC_RULES]
         return min(held, key=lambda c: c.accel_mps2) if held else None
@@ -567,16 +566,15 @@ class ArbiterService:
     def _map_line(
         self, town: Town | None, place: Placement | None, frame: SensorFrame
     ) -> MapStopLine | None:
-        """The map's stop line ahead of the bumper for the fast controller,
-        and whether the route turns left at that junction; ``NO_LINE`` where
-        the map has no light or sign ahead within range (also once the
-        bumper is past the line); None without a map or off its lanes."""
+        """The map's stop line ahead of the bumper, for the fast controller
+        (none once the bumper is past it: the planner's estimate rules there),
+        and whether the route turns left at that junction."""
         limit = self.cfg.fast.map_line_range_m
         if town is None or place is None or limit <= 0.0:
             return None
         ahead = control_line_ahead(town, place, limit + HALF_LENGTH_M)
         if ahead is None or ahead[1] < HALF_LENGTH_M:
-            return NO_LINE
+            return None
         gap = ahead[1] - HALF_LENGTH_M
         command, distance = next_command(
             np.asarray(frame.route_xy_m),

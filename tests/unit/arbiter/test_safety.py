@@ -11,13 +11,7 @@ import pytest
 from schemas.common import ActorKind
 from schemas.llm import JunctionRule
 from services.arbiter.config import FastSafetyConfig
-from services.arbiter.safety import (
-    NO_LINE,
-    FastController,
-    FastResult,
-    MapStopLine,
-    Rule,
-)
+from services.arbiter.safety import FastController, FastResult, MapStopLine, Rule
 from services.driving.kinematics import EGO_LENGTH_M
 from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad
 
@@ -252,36 +246,6 @@ def test_a_red_misread_for_a_moment_does_not_set_the_car_off() -> None:
     results = drive(road, 30.0, flicker, map_line_at(line, JunctionRule.SIGNAL))
     assert road.ego.v < 0.05 and 1.5 < line - road.ego.front_x < 3.5
     assert results[-1].rule is Rule.RED_LIGHT
-
-
-def test_readings_of_a_light_or_sign_the_map_does_not_have_are_ignored() -> None:
-    road = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
-
-    def phantom(road: StraightRoad) -> dict:
-        return {"red_light_prob": 0.9, "stop_sign_prob": 0.9}
-
-    results = drive(road, 10.0, phantom, lambda _: NO_LINE)
-    assert road.ego.v > 7.0 and not any(r.traffic_stop for r in results)
-
-
-def test_a_plan_that_stops_short_of_a_stop_line_is_moved_up_to_it() -> None:
-    line = 60.0
-
-    def short_of_line(road: StraightRoad) -> dict:
-        ahead = line - road.ego.front_x
-        # a hesitant planner: it stops some 8 m before the line, stands at
-        # the line, and only goes on once past it
-        short = 8.0 <= ahead <= 14.0
-        at_line = -1.0 <= ahead < 8.0 and road.ego.v < 0.5
-        return {
-            "stop_sign_prob": 0.9 if -1.0 <= ahead <= 40.0 else 0.0,
-            "plan_speed_mps": 0.0 if short or at_line else None,
-        }
-
-    road = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
-    results = drive(road, 40.0, short_of_line, map_line_at(line, JunctionRule.STOP))
-    assert Rule.STOP_SIGN_WAIT in {r.rule for r in results}
-    assert road.ego.front_x > line + 20.0
 
 
 def test_red_light_without_a_predicted_line_brakes_at_once() -> None:
