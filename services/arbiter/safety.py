@@ -16,20 +16,20 @@ earlier rule is the one reported:
    before the stop line, or brake when no line is known. The line is the
    HD map's where the map has a light at the junction ahead (a
    :class:`MapStopLine`), else the planner's estimate. A line nearer than
-   the stopping distance at ``too_late_decel_mps2`` is crossed. When a
-   red the car has stood at for ``signal_go_after_s`` clears (stays
-   below the threshold for ``signal_clear_s``), the
-   controller sets the car off as after a stop sign (below), until the
-   bumper is over the line or ``signal_commit_s`` have passed, except where
-   the route turns left there while a vehicle is seen coming the other
-   way (oncoming traffic has the way, and its light turns green too): a planner
-   that sees the green from a standstill often keeps standing (the
-   inertia of behaviour cloning). For ``signal_commit_s`` after that the
-   light is not obeyed again: pulling up to the line the car loses its
-   lamp from view, and a green lasts longer than that.
-   Where the map has a light at the junction ahead, a stop-sign reading
-   counts as a red (both are red and stand at the line), and where it has
-   a stop sign, a red reading counts as the sign.
+   the stopping distance at ``too_late_decel_mps2`` is crossed.
+   When a red the car has stood at for ``signal_go_after_s`` clears (stays
+   below the threshold for ``signal_clear_s``), the controller sets the
+   car off as after a stop sign (below), until the bumper is over the line
+   or ``signal_commit_s`` have passed, except where the route turns left
+   there while a vehicle is seen coming the other way (oncoming traffic
+   has the way, and its light turns green too): a planner that sees the
+   green from a standstill often keeps standing (the inertia of behaviour
+   cloning). For ``signal_commit_s`` after that the light is not obeyed
+   again: pulling up to the line the car loses its lamp from view, and a
+   green lasts longer than that. Where the map has a light at the junction
+   ahead, a stop-sign reading counts as a red (both are red and stand at
+   the line), and where it has a stop sign, a red reading counts as the
+   sign.
 4. ``stop_sign`` / ``stop_sign_wait`` — the stop-sign probability is above
    its threshold: stop fully at the line (the map's, as for a light),
    stand ``stop_hold_s``, then go, and ignore the sign for the next
@@ -72,6 +72,7 @@ from services.arbiter.config import FastSafetyConfig
 from services.arbiter.occupancy import Detections, EgoPath, Hit, occupancy
 from services.arbiter.tracking import Actuation, LateralTracker, SpeedTracker, actuate
 from services.driving.control import stopping_distance_m
+from services.driving.geometry import wrap_angle
 from services.driving.kinematics import (
     EGO_LENGTH_M,
     EGO_WIDTH_M,
@@ -254,7 +255,7 @@ def oncoming_vehicle(det: Detections) -> bool:
     if len(det) == 0:
         return False
     x, y = det.xy[:, 0], det.xy[:, 1]
-    facing = np.abs((det.yaw - math.pi + math.pi) % (2 * math.pi) - math.pi)
+    facing = np.abs(wrap_angle(det.yaw - math.pi))
     return bool(
         np.any(
             np.isin(det.kind, (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))
