@@ -37,7 +37,13 @@ import numpy as np
 
 from schemas.arbiter import ArbiterState, DecisionRecord, Mode
 from schemas.common import NavCommand
-from schemas.llm import Decision, DecisionReply, ReasoningTrace, SceneQuery
+from schemas.llm import (
+    Decision,
+    DecisionReply,
+    JunctionRule,
+    ReasoningTrace,
+    SceneQuery,
+)
 from schemas.planner import OBJECT_COLUMNS, Plan
 from schemas.sim import (
     AdminOp,
@@ -79,14 +85,12 @@ from services.arbiter.safety import (
     Rule,
 )
 from services.arbiter.scene import (
-    Placement,
     PoseFilter,
     RouteProgress,
     build_query,
     control_line_ahead,
     locate,
     next_command,
-    signal_ahead_within,
 )
 from services.arbiter.slow_safety import SlowController, SlowResult
 from services.arbiter.tracking import Actuation
@@ -245,7 +249,20 @@ class ArbiterService:
         self._route_at = self.progress.update(route_xy, pose[0], pose[1])
         age = MAX_AGE_S if plan is None else max(t - plan.sim_time_s, 0.0)
         place = locate(route.town, *pose) if route.town is not None else None
-        self._line = self._map_line(route.town, place, frame)
+        # the light or sign ahead, looked up once for the controller and the handoff
+        ahead = (
+            control_line_ahead(
+                route.town,
+                place,
+                max(
+                    cfg.fast.map_line_range_m + HALF_LENGTH_M,
+                    cfg.handoff.signal_stall_m,
+                ),
+            )
+            if route.town is not None and place is not None
+            else None
+        )
+        self._line = self._map_line(ahead, route_xy, frame)
         fast = (
             self.fast.step(self._tracked(plan, pose), frame.speed_mps, t, self._line)
             if plan is not None
@@ -260,9 +277,9 @@ class ArbiterService:
         # stands at its green); standing longer, the planner has stalled
         at_signal = self.signal_wait.update(
             frame.speed_mps < cfg.handoff.held_speed_mps
-            and route.town is not None
-            and place is not None
-            and signal_ahead_within(route.town, place, cfg.handoff.signal_stall_m),
+            and ahead is not None
+            and ahead[0] is JunctionRule.SIGNAL
+            and ahead[1] <= cfg.handoff.signal_stall_m,
             fast is not None and fast.rule is Rule.PLAN_STOP,
             dt,
             cfg.handoff.signal_stall_s,
@@ -564,22 +581,23 @@ class ArbiterService:
         return min(held, key=lambda c: c.accel_mps2) if held else None
 
     def _map_line(
-        self, town: Town | None, place: Placement | None, frame: SensorFrame
+        self,
+        ahead: tuple[JunctionRule, float] | None,
+        route_xy: np.ndarray,
+        frame: SensorFrame,
     ) -> MapStopLine | None:
-        """The map's stop line ahead of the bumper, for the fast controller
-        (none once the bumper is past it: the planner's estimate rules there),
+        """The map's stop line ahead of the bumper, for the fast controller,
+        from the light or sign ``ahead`` (``control_line_ahead``; none once
+        the bumper is past the line: the planner's estimate rules there),
         and whether the route turns left at that junction."""
         limit = self.cfg.fast.map_line_range_m
-        if town is None or place is None or limit <= 0.0:
+        if ahead is None or limit <= 0.0:
             return None
-        ahead = control_line_ahead(town, place, limit + HALF_LENGTH_M)
-        if ahead is None or ahead[1] < HALF_LENGTH_M:
+        if not HALF_LENGTH_M <= ahead[1] <= limit + HALF_LENGTH_M:
             return None
         gap = ahead[1] - HALF_LENGTH_M
         command, distance = next_command(
-            np.asarray(frame.route_xy_m),
-            np.asarray(frame.route_commands),
-            *self._route_at,
+            route_xy, np.asarray(frame.route_commands), *self._route_at
         )
         turns_left = command is NavCommand.LEFT and distance <= gap + TURN_WITHIN_M
         return MapStopLine(ahead[0], gap, turns_left)
