@@ -76,11 +76,14 @@ class LaneTable:
     def _segment(
         self, lane: np.ndarray, s: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        s = np.clip(s, 0.0, self.length[lane])
-        i = np.searchsorted(self.key, lane * KEY_SPAN + s, side="right") - 1
-        i = np.clip(i, self.start[lane], self.start[lane] + self.count[lane] - 2)
-        seg = np.maximum(self.s[i + 1] - self.s[i], 1e-9)
-        frac = np.clip((s - self.s[i]) / seg, 0.0, 1.0)
+        # minimum(maximum()) is np.clip without its dispatch cost
+        s = np.minimum(np.maximum(s, 0.0), self.length[lane])
+        i = self.key.searchsorted(lane * KEY_SPAN + s, side="right") - 1
+        first = self.start[lane]
+        i = np.minimum(np.maximum(i, first), first + self.count[lane] - 2)
+        s_i = self.s[i]
+        seg = np.maximum(self.s[i + 1] - s_i, 1e-9)
+        frac = np.minimum(np.maximum((s - s_i) / seg, 0.0), 1.0)
         return i, frac
 
     def pose(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -88,7 +91,8 @@ class LaneTable:
         lane = np.asarray(lane, dtype=np.int64)
         s = np.asarray(s, dtype=np.float64)
         i, frac = self._segment(lane, s)
-        p = self.points[i] + frac[..., None] * (self.points[i + 1] - self.points[i])
+        a = self.points[i]
+        p = a + frac[..., None] * (self.points[i + 1] - a)
         return p, self.seg_heading[i]
 
     def along(
@@ -101,12 +105,12 @@ class LaneTable:
         """
         lane = np.asarray(lane, dtype=np.int64)
         s = np.asarray(s, dtype=np.float64)
-        seq = np.column_stack((lane, path))  # (n, 1+D)
+        seq = np.concatenate((lane[:, None], path), axis=1)  # (n, 1+D)
         valid = seq >= 0
         lens = np.where(valid, self.length[np.maximum(seq, 0)], 0.0)
         lens[:, 0] -= s
         lens = np.maximum(lens, 0.0)
-        cum = np.cumsum(lens, axis=1)  # end of each lane, relative to now
+        cum = lens.cumsum(axis=1)  # end of each lane, relative to now
         last_valid = valid.sum(axis=1) - 1
         seg = (dist[:, :, None] >= cum[:, None, :]).sum(axis=2)
         seg = np.minimum(seg, last_valid[:, None])

@@ -263,26 +263,25 @@ class LaneIndex:
         keep = dist <= radius_m
         idx, dist, t = idx[keep], dist[keep], t[keep]
         order = np.argsort(dist, kind="stable")
-        seen: set[int] = set()
-        out: list[tuple[int, float, float, float]] = []
-        for k in order:
-            i = idx[k]
-            lane = int(self.lane[i])
-            if lane in seen:
-                continue
-            seen.add(lane)
-            seg = self.b[i] - self.a[i]
-            cross = seg[0] * (y - self.a[i][1]) - seg[1] * (x - self.a[i][0])
-            offset = float(dist[k]) * (1.0 if cross >= 0 else -1.0)
-            out.append(
-                (
-                    lane,
-                    float(self.s0[i] + t[k] * self.seg_len[i]),
-                    offset,
-                    float(dist[k]),
-                )
+        # the closest segment of each lane: its first place in that order
+        lanes = self.lane[idx[order]]
+        _, first = np.unique(lanes, return_index=True)
+        pick = order[np.sort(first)]
+        i = idx[pick]
+        a, seg = self.a[i], self.b[i] - self.a[i]
+        cross = seg[:, 0] * (y - a[:, 1]) - seg[:, 1] * (x - a[:, 0])
+        d = dist[pick]
+        offset = np.where(cross >= 0, d, -d)
+        along = self.s0[i] + t[pick] * self.seg_len[i]
+        return list(
+            zip(
+                self.lane[i].tolist(),
+                along.tolist(),
+                offset.tolist(),
+                d.tolist(),
+                strict=True,
             )
-        return out
+        )
 
 
 class Town:

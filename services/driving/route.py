@@ -22,12 +22,14 @@ from schemas.sim import NavCommand, TurnKind
 from services.driving.geometry import cumulative_length, resample
 from services.driving.road import Town
 
-__all__ = ["PlannedRoute", "RouteError", "plan_route"]
+__all__ = ["DENSE_SPACING_M", "PlannedRoute", "RouteError", "plan_route"]
 
 LANE_CHANGE_M = 30.0
 """Length of one lane change along the road [m]."""
 PLAN_SPACING_M = 40.0
 """Spacing of lane-follow points in the sparse plan [m]."""
+DENSE_SPACING_M = 1.0
+"""Spacing of the dense route's points (route completion moves in these steps) [m]."""
 
 _TURN_COMMAND = {
     TurnKind.LEFT: NavCommand.LEFT,
@@ -285,7 +287,7 @@ def _assemble(town: Town, spec: RouteSpec | None, pieces: list[Piece]) -> Planne
     raw_lanes = np.concatenate(chunk_lanes)
     keep = np.concatenate(([True], np.linalg.norm(np.diff(raw, axis=0), axis=1) > 1e-6))
     raw, raw_lanes = raw[keep], raw_lanes[keep]
-    dense = resample(raw, 1.0)
+    dense = resample(raw, DENSE_SPACING_M)
     # lane under each dense point: nearest raw point
     s_raw = cumulative_length(raw)
     s_dense = cumulative_length(dense)

@@ -135,6 +135,11 @@ class PlannerConfig(ServiceConfig):
     threads: int | None = Field(
         default=None, ge=1, description="torch threads (default: half the cores)"
     )
+    freeze: bool = Field(
+        default=True,
+        description="trace and freeze the network at start (a frozen graph "
+        "runs a third faster on CPU than the eager modules); off runs it eagerly",
+    )
     object_threshold: float = Field(default=0.35, ge=0.0, le=1.0)
     max_objects: int = Field(default=48, ge=1)
     stop_line_threshold: float = Field(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -22,7 +23,7 @@ from services.fast_planner.config import PlannerConfig
 from services.fast_planner.inputs import planner_inputs
 from services.fast_planner.model import PlannerNet, decode_objects
 
-__all__ = ["Planner", "default_threads", "fold_batch_norms"]
+__all__ = ["Planner", "default_threads", "fold_batch_norms", "freeze_network"]
 
 
 def default_threads() -> int:
@@ -65,6 +66,56 @@ def fold_batch_norms(module: nn.Module) -> nn.Module:
     return module
 
 
+class _Outputs(nn.Module):
+    """The network with its outputs as a tuple, which a trace can record."""
+
+    def __init__(self, net: PlannerNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(
+        self,
+        bev: torch.Tensor,
+        cameras: torch.Tensor,
+        speed_mps: torch.Tensor,
+        target_xy_m: torch.Tensor,
+        command: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        out = self.net(bev, cameras, speed_mps, target_xy_m, command)
+        return out.waypoints, out.state, out.object_map
+
+
+def freeze_network(
+    net: PlannerNet, example: tuple[torch.Tensor, ...]
+) -> torch.jit.ScriptModule:
+    """``net`` (eval, norms folded) traced on one batch of ``example``
+    inputs and frozen: weights become constants of one graph with no
+    Python in between. Its outputs are (waypoints, state, object_map), the
+    same as the eager network's up to float rounding, for inputs of the
+    example's shapes (the planner's are fixed by the checkpoint's config).
+
+    The weights are kept in the default memory layout: on the CPUs
+    measured, the frozen graph ran faster that way than channels-last.
+    TorchScript is deprecated in favour of ``torch.compile`` and
+    ``torch.export``, but neither serves here: ``torch.compile`` needs a C++
+    toolchain and minutes of compiling on two cores at every start, and the
+    module of ``torch.export`` ran no faster than the eager network. Its
+    deprecation warning is silenced for these two calls only, as are the
+    tracer's notes on shape checks it records as constants (the shapes are
+    fixed).
+    """
+    net = net.to(memory_format=torch.contiguous_format)
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.filterwarnings(
+            "ignore",
+            message=r"`torch\.jit\.\w+` is deprecated",
+            category=DeprecationWarning,
+        )
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        traced = torch.jit.trace(_Outputs(net), example, check_trace=False)
+        return torch.jit.freeze(traced.eval())
+
+
 class Planner:
     """A loaded network that answers SensorFrames with Plans."""
 
@@ -79,9 +130,23 @@ class Planner:
             net, self.model_id = load_checkpoint(config.checkpoint)
         else:
             self.model_id = "in-memory"
-        self.net = fold_batch_norms(net.eval()).to(memory_format=torch.channels_last)
+        net = fold_batch_norms(net.eval()).to(memory_format=torch.channels_last)
         self.cfg = net.cfg
+        self.net: nn.Module = net
+        if config.freeze:
+            self.net = freeze_network(net, self._example())
         self.frames = 0
+
+    def _example(self) -> tuple[torch.Tensor, ...]:
+        """Inputs of the shapes and types :meth:`plan` feeds the network."""
+        cfg = self.cfg
+        return (
+            torch.zeros((1, 3, cfg.bev_px, cfg.bev_px), dtype=torch.uint8),
+            torch.zeros((1, 3, 4, cfg.camera_px), dtype=torch.float32),
+            torch.tensor([0.0]),
+            torch.zeros((1, 2), dtype=torch.float32),
+            torch.tensor([4]),
+        )
 
     def plan(self, frame: SensorFrame) -> Plan:
         """The Plan for one frame."""
@@ -95,14 +160,17 @@ class Planner:
                 torch.from_numpy(inputs.target_xy_m[None]),
                 torch.tensor([int(inputs.command)]),
             )
-            state = torch.sigmoid(out.state[0]).tolist()
+            if not isinstance(out, tuple):
+                out = (out.waypoints, out.state, out.object_map)
+            waypoints_t, state_t, object_map = out
+            state = torch.sigmoid(state_t[0]).tolist()
             objects = decode_objects(
-                out.object_map,
+                object_map,
                 self.cfg,
                 self.config.object_threshold,
                 self.config.max_objects,
             )[0]
-            waypoints = out.waypoints[0].numpy().astype(np.float32)
+            waypoints = waypoints_t[0].numpy().astype(np.float32)
         stop_line = None
         if state[3] > self.config.stop_line_threshold:
             stop_line = float(state[4] * self.cfg.stop_line_range_m)

@@ -1,7 +1,8 @@
 """The world service: owns the clock, serves the map and admin queries,
 and runs routes in lockstep or realtime (DESIGN §4, §5).
 
-Lockstep: publish SensorFrame(k) and WorldTruth(k), wait for
+Lockstep: publish SensorFrame(k) and WorldTruth(k), let the NPCs decide
+their controls (``World.prepare``, which needs no ego control), wait for
 ControlCommand(k) (up to ``control_timeout_s``; on timeout the previous
 command is applied and a late control counted), then step. Realtime: tick
 at wall-clock 20 Hz with the newest command; the drive-by-wire watchdog
@@ -284,6 +285,8 @@ class SimService:
         while not self._stop.is_set() and world.ended is None:
             tick = world.tick
             self._publish_tick(world)
+            # the NPCs' half of the tick runs while the agent computes its control
+            world.prepare()
             command = self._wait_control(tick, timeout_s)
             timeout_s = cfg.control_timeout_s
             if command is None:

@@ -27,7 +27,7 @@ from schemas.sim import ActorKind, TurnKind
 from services.driving.control import STOP_DECEL_MPS2, can_stop
 from services.driving.kinematics import EGO_LENGTH_M
 from services.driving.road import Town
-from services.driving.route import PlannedRoute
+from services.driving.route import DENSE_SPACING_M, PlannedRoute
 from services.sim.world.pedestrians import Walker
 from services.sim.world.placement import NoSpot, Spot
 
@@ -332,7 +332,11 @@ class CyclistAfterTurn(Scenario):
             self._set_off(world)  # the ego has passed: cross behind it
             return
         v = world.ego_speed_mps
-        if max(ahead, 0.0) / max(v, 3.0) > self.lead_s:
+        # progress moves in steps of the dense route's spacing: judged on the
+        # step's far end, the rider's window (time to go, room to stop) is
+        # never stepped over, whatever the speed
+        near = max(ahead - DENSE_SPACING_M, 0.0)
+        if near / max(v, 3.0) > self.lead_s:
             return
         front = ahead - EGO_LENGTH_M / 2
         if can_stop(front, v, STOP_DECEL_MPS2, self.stop_margin_m):

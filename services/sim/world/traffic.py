@@ -57,10 +57,18 @@ from services.driving.right_of_way import (
 )
 from services.driving.road import Town
 
-__all__ = ["EgoPose", "Traffic", "TrafficConfig", "TrafficInputs"]
+__all__ = ["EgoPose", "Traffic", "TrafficConfig", "TrafficDecision", "TrafficInputs"]
 
 PATH_DEPTH = 5
 """Upcoming lanes kept per vehicle."""
+
+# plain ints for array arithmetic: numpy takes an IntEnum member several
+# times slower than an int
+_FREE = int(VehicleMode.FREE)
+_DRIVE = int(VehicleMode.DRIVE)
+_GRANTED = int(ActorFlag.GRANTED)
+_RUNS_RED = int(ActorFlag.RUNS_RED)
+_STATIC = int(ActorFlag.STATIC)
 
 
 @dataclass(frozen=True)
@@ -163,13 +171,24 @@ class TrafficInputs:
     """Other occupied points (walkers, props) that respawns keep away from."""
 
 
+@dataclass(frozen=True)
+class TrafficDecision:
+    """What :meth:`Traffic.decide` chose for one tick: the driving vehicles'
+    slots with their acceleration and steering, and the inputs it saw."""
+
+    drive: np.ndarray
+    accel_mps2: np.ndarray
+    steer_rad: np.ndarray
+    inputs: TrafficInputs
+
+
 FOLLOWER_IDM = IDMParams(
     accel_mps2=2.5, comfort_decel_mps2=3.0, headway_s=1.5, jam_m=2.0
 )
 """A typical driver, as a car changing lanes expects its new follower to be."""
 
 
-def _clear(flags: np.ndarray, idx: np.ndarray | int, flag: ActorFlag) -> None:
+def _clear(flags: np.ndarray, idx: np.ndarray | int, flag: int) -> None:
     flags[idx] &= ~np.int64(flag)
 
 
@@ -242,7 +261,7 @@ class Traffic:
 
     def slot_of(self, aid: int) -> int | None:
         """The slot of actor ``aid`` (None once it has left)."""
-        found = np.flatnonzero((self.aid == aid) & (self.mode != VehicleMode.FREE))
+        found = np.flatnonzero((self.aid == aid) & (self.mode != _FREE))
         return int(found[0]) if len(found) else None
 
     def occupant(self, i: int) -> Occupant:
@@ -259,10 +278,10 @@ class Traffic:
             self.v[idx].tolist(),
             self.length[idx].tolist(),
             self.path[idx, 0].tolist(),
-            ((flags & ActorFlag.GRANTED) != 0).tolist(),
-            ((flags & ActorFlag.RUNS_RED) != 0).tolist(),
+            ((flags & _GRANTED) != 0).tolist(),
+            ((flags & _RUNS_RED) != 0).tolist(),
             self.stopped_at[idx].tolist(),
-            ((flags & ActorFlag.STATIC) != 0).tolist(),
+            ((flags & _STATIC) != 0).tolist(),
             self.still_s[idx].tolist(),
             strict=True,
         )
@@ -271,10 +290,10 @@ class Traffic:
     # -- slots ---------------------------------------------------------------
     @property
     def active(self) -> np.ndarray:
-        return self.mode != VehicleMode.FREE
+        return self.mode != _FREE
 
     def _free_slot(self) -> int:
-        free = np.flatnonzero(self.mode == VehicleMode.FREE)
+        free = np.flatnonzero(self.mode == _FREE)
         if len(free) == 0:
             raise RuntimeError("traffic capacity exhausted")
         return int(free[0])
@@ -450,15 +469,20 @@ class Traffic:
 
     # -- the tick ------------------------------------------------------------
     def step(self, inputs: TrafficInputs) -> None:
-        """Advance every driving vehicle by one tick."""
+        """Advance every driving vehicle by one tick: :meth:`decide`, then
+        :meth:`advance`."""
+        self.advance(self.decide(inputs))
+
+    def decide(self, inputs: TrafficInputs) -> TrafficDecision:
+        """Every driving vehicle's acceleration and steering for this tick,
+        from the world as ``inputs`` show it (nothing moves yet)."""
         self._tick += 1
         self._ego = inputs.ego
         self._avoid_xy = inputs.avoid_xy
         cfg = self.cfg
-        dt = inputs.dt_s
-        drive = np.flatnonzero(self.mode == VehicleMode.DRIVE)
+        drive = np.flatnonzero(self.mode == _DRIVE)
         if len(drive) == 0:
-            return
+            return TrafficDecision(drive, np.zeros(0), np.zeros(0), inputs)
         n = len(drive)
         q = SAMPLE_Q_M
         lanes_k, s_k = self.along(drive, np.broadcast_to(q, (n, len(q))))
@@ -504,7 +528,7 @@ class Traffic:
         )
         # a car queued behind another that stops before the line has nothing to ask yet
         approaching &= gap > remaining - 1.0
-        _clear(self.flags, drive[~approaching], ActorFlag.GRANTED)
+        _clear(self.flags, drive[~approaching], _GRANTED)
         stop_gap = self._junction_gates(drive, approaching, remaining, v, inputs)
         use_stop = stop_gap < gap
         gap = np.where(use_stop, stop_gap, gap)
@@ -558,6 +582,15 @@ class Traffic:
             self.wheelbase[drive],
             cfg.max_steer_rad,
         )
+        return TrafficDecision(drive, acc, steer, inputs)
+
+    def advance(self, decision: TrafficDecision) -> None:
+        """Move the vehicles of ``decision`` by one tick with its controls."""
+        drive, acc, steer = decision.drive, decision.accel_mps2, decision.steer_rad
+        if len(drive) == 0:
+            return
+        dt = decision.inputs.dt_s
+        v = self.v[drive]
         x, y, yaw, v_new = bicycle_step(
             self.x[drive],
             self.y[drive],
@@ -579,7 +612,7 @@ class Traffic:
         self.s[drive] = np.maximum(self.s[drive] + correction, 0.0)
         self.lateral[drive] = -dx * np.sin(h) + dy * np.cos(h)
         self._advance_lanes(drive)
-        self._lane_changes(drive, dt, inputs.occupancy)
+        self._lane_changes(drive, dt, decision.inputs.occupancy)
         self._bookkeeping(drive, dt)
 
     def _head_on_ahead(
@@ -650,7 +683,7 @@ class Traffic:
         t = inputs.t_s
         gap = np.full(len(drive), np.inf)
         lane = self.lane[drive]
-        runs_red = (self.flags[drive] & ActorFlag.RUNS_RED) != 0
+        runs_red = (self.flags[drive] & _RUNS_RED) != 0
         group = self.table.signal_group[lane]
         states, left_s = inputs.signal_states, inputs.signal_left_s
         has_group = (group >= 0) & (len(states) > 0)
@@ -661,7 +694,7 @@ class Traffic:
         arrived = stop_lane & np.isnan(self.stopped_at[drive])
         arrived &= stopped_at_line(v, remaining)
         self.stopped_at[drive[arrived]] = t
-        granted = (self.flags[drive] & ActorFlag.GRANTED) != 0
+        granted = (self.flags[drive] & _GRANTED) != 0
         left_turn = self.table.turn_left[np.maximum(self.path[drive, 0], 0)]
         held = ~runs_red & must_stop_for_signal(
             state,
@@ -673,7 +706,7 @@ class Traffic:
             cfg=rules,
         )
         rescind = granted & held
-        _clear(self.flags, drive[rescind], ActorFlag.GRANTED)
+        _clear(self.flags, drive[rescind], _GRANTED)
         granted &= ~rescind
         unserved = ~runs_red & stop_sign_pending(
             stop_lane, self.stopped_at[drive], t, rules
@@ -703,11 +736,11 @@ class Traffic:
     def _sync_grants(self, occupancy: Occupancy) -> None:
         """Bring the occupants' grants up to this tick's (some were just
         rescinded or dropped)."""
-        active = np.flatnonzero(self.mode != VehicleMode.FREE)
+        active = np.flatnonzero(self.mode != _FREE)
         granted = dict(
             zip(
                 self.aid[active].tolist(),
-                ((self.flags[active] & ActorFlag.GRANTED) != 0).tolist(),
+                ((self.flags[active] & _GRANTED) != 0).tolist(),
                 strict=True,
             )
         )

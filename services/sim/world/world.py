@@ -47,7 +47,13 @@ from services.sim.world.placement import place_scenarios
 from services.sim.world.scenarios import Scenario, build_scenario
 from services.sim.world.sensors import Scene, SensorRig, SensorSpec
 from services.sim.world.towns import load_town
-from services.sim.world.traffic import EgoPose, Traffic, TrafficConfig, TrafficInputs
+from services.sim.world.traffic import (
+    EgoPose,
+    Traffic,
+    TrafficConfig,
+    TrafficDecision,
+    TrafficInputs,
+)
 
 __all__ = [
     "Control",
@@ -59,6 +65,11 @@ __all__ = [
     "WorldEvent",
 ]
 
+_GREEN, _YELLOW, _RED = (
+    int(SignalState.GREEN),
+    int(SignalState.YELLOW),
+    int(SignalState.RED),
+)
 EGO_COVER_EXCESS_M = 0.1
 """The ego's footprint circles cover its corners, sticking out this much."""
 EGO_CLAIM_MPS = 1.0
@@ -172,6 +183,8 @@ class World:
         self.t = 0.0
         self.tick = 0
         self._actors_now: dict[str, np.ndarray] | None = None
+        self._prepared: tuple[TrafficDecision, np.ndarray] | None = None
+        """This tick's NPC decisions and the vehicles walkers see (prepare)."""
         start = self.route.dense[0]
         self.ego = Ego(float(start[0]), float(start[1]), self.route.heading_at(0.5))
         self._prev_pose = (self.ego.x, self.ego.y, self.ego.yaw)
@@ -220,6 +233,12 @@ class World:
             self.physics.add_trigger(f"stop-{stop.id}", stop.trigger)
         self._posts = self._post_boxes()
         self._scene_static = self._static_scene()
+        groups = self.town.signal_groups
+        self._signal_timing = tuple(
+            np.array([getattr(g, name) for g in groups], dtype=np.float64)
+            for name in ("green_start_s", "cycle_s", "green_s", "yellow_s")
+        )
+        """Each group's green start, cycle, green and yellow times [s]."""
         self._signals = self._signal_states()
         self._stop_target: int | None = None
         self._stop_centres = np.array(
@@ -440,9 +459,19 @@ class World:
     def _signal_states(self) -> np.ndarray:
         """Lamp state of every group now (forced phases included); also notes
         how long each keeps its state in ``self._signal_left``."""
-        groups = self.town.signal_groups
-        states = np.array([int(g.state_at(self.t)) for g in groups], dtype=np.uint8)
-        left = np.array([g.time_to_change_s(self.t) for g in groups], dtype=np.float64)
+        # SignalGroup.state_at and time_to_change_s for every group at once
+        start, cycle, green, yellow = self._signal_timing
+        phase = (self.t - start) % cycle
+        amber_end = green + yellow
+        is_green, is_amber = phase < green, phase < amber_end
+        states = np.where(is_green, _GREEN, np.where(is_amber, _YELLOW, _RED)).astype(
+            np.uint8
+        )
+        left = np.where(
+            is_green,
+            green - phase,
+            np.where(is_amber, amber_end - phase, cycle - phase),
+        )
         for gid, (state, until) in list(self._forced.items()):
             if self.t < until:
                 states[gid] = int(state)
@@ -603,16 +632,22 @@ class World:
         return occ
 
     # -- the tick ----------------------------------------------------------------------
-    def step(self, control: Control) -> list[WorldEvent]:
-        """Apply ``control`` for one tick and advance everything."""
-        if self.ended is not None:
-            return []
+    def prepare(self) -> None:
+        """The half of a tick that needs no control: scenarios act, the
+        lamps change and every NPC driver decides how it drives, all on the
+        world as it stands now.
+
+        NPCs so never react to the ego's control of the same tick, as under
+        CARLA's traffic manager, which plans the NPCs on each tick's
+        snapshot while the ego agent computes its own control. A service
+        calls it while it waits for that control (nothing here depends on
+        it); :meth:`step` calls it when nobody has. Calling it again before
+        the next :meth:`step` does nothing.
+        """
+        if self.ended is not None or self._prepared is not None:
+            return
         self.events = []
         self._actors_now = None
-        dt = self.dt
-        self._apply_control(control)
-        self._locate_ego()
-        self._ego_waiting()
         for scenario in self.scenarios:
             if not scenario.fired and self.progress_m >= scenario.trigger_m:
                 scenario.fired = True
@@ -647,9 +682,9 @@ class World:
         avoid = [self.peds.states()[:, :2]] if self.peds.walkers else []
         if self.props:
             avoid.append(np.array([[p["x"], p["y"]] for p in self.props]))
-        self.traffic.step(
+        decision = self.traffic.decide(
             TrafficInputs(
-                dt_s=dt,
+                dt_s=self.dt,
                 t_s=self.t,
                 feet=feet,
                 occupancy=self._occupancy(),
@@ -662,6 +697,22 @@ class World:
         vehicles = np.column_stack(
             (actors["x"], actors["y"], actors["yaw"], actors["v"])
         )[np.isin(actors["kinds"], (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))]
+        self._prepared = (decision, vehicles)
+
+    def step(self, control: Control) -> list[WorldEvent]:
+        """Apply ``control`` for one tick and advance everything (after
+        :meth:`prepare`, which it calls if nobody has)."""
+        if self.ended is not None:
+            return []
+        self.prepare()
+        assert self._prepared is not None
+        decision, vehicles = self._prepared
+        self._prepared = None
+        dt = self.dt
+        self._apply_control(control)
+        self._locate_ego()
+        self._ego_waiting()
+        self.traffic.advance(decision)
         self.peds.step(dt, self.t, self._signals, vehicles)
         actors = self._actors()
         self._actors_now = actors
@@ -840,7 +891,7 @@ class World:
             parts.append(np.array([w.colour for w in self.peds.walkers], np.float32))
         if self.props:
             parts.append(np.array([p["colour"] for p in self.props], np.float32))
-        return np.vstack(parts)
+        return np.concatenate(parts)
 
     def _current_actors(self) -> dict[str, np.ndarray]:
         return self._actors_now if self._actors_now is not None else self._actors()

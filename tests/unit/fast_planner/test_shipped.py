@@ -32,3 +32,17 @@ def test_the_default_planner_drives_from_the_shipped_checkpoint() -> None:
     assert np.isfinite(a.waypoints_m).all() and a.waypoints_m.shape == (6, 2)
     np.testing.assert_array_equal(a.waypoints_m, b.waypoints_m)
     assert a.red_light_prob == b.red_light_prob
+
+
+def test_the_frozen_network_plans_as_the_eager_one() -> None:
+    frozen = Planner(PlannerConfig(threads=1))
+    eager = Planner(PlannerConfig(threads=1, freeze=False))
+    assert frozen.net is not eager.net and not isinstance(eager.net, type(frozen.net))
+    for tick, speed in ((3, 0.0), (4, 6.5)):
+        frame = sample_sensor_frame(tick=tick, speed_mps=speed)
+        a, b = frozen.plan(frame), eager.plan(frame)
+        np.testing.assert_allclose(a.waypoints_m, b.waypoints_m, atol=1e-4)
+        assert abs(a.red_light_prob - b.red_light_prob) < 1e-4
+        assert abs(a.stop_sign_prob - b.stop_sign_prob) < 1e-4
+        assert a.objects.shape == b.objects.shape
+        np.testing.assert_allclose(a.objects, b.objects, atol=1e-3)

@@ -274,3 +274,39 @@ def test_expert_route_records_repeat_exactly_for_a_seed() -> None:
     first, again = record(3), record(3)
     assert first == again
     assert first["status"] == "Completed"
+
+
+def test_npcs_decide_a_tick_on_the_world_before_the_egos_control() -> None:
+    """A car right behind the ego drives the same next tick whatever the ego
+    does in it (NPCs plan on the tick's snapshot, as CARLA's traffic manager
+    does), so a service can let them decide while it waits for the control;
+    on the tick after, the follower reacts."""
+    spec = RouteSpec(
+        id="follow", town="town02", path=["a1", "b1", "b2"], traffic=NO_TRAFFIC
+    )
+
+    def world_with_a_follower() -> tuple[World, int]:
+        world = World(spec, seed=1)
+        run(world, blind, 4.0)
+        follower = world.spawn_vehicle(world.ego_lane, world.ego_s - 9.0, v=world.ego.v)
+        run(world, blind, 1.0)
+        return world, follower
+
+    def follower_state(world: World, aid: int) -> np.ndarray:
+        slot = world.traffic.slot_of(aid)
+        assert slot is not None
+        tr = world.traffic
+        return np.array([tr.x[slot], tr.y[slot], tr.v[slot], tr.accel[slot]])
+
+    brake, throttle = Control(brake=1.0), Control(throttle=1.0)
+    a, aid_a = world_with_a_follower()
+    b, aid_b = world_with_a_follower()
+    a.prepare()
+    a.prepare()  # a second call before the step changes nothing
+    a.step(brake)
+    b.step(throttle)  # prepares by itself
+    assert a.ego.v < b.ego.v
+    np.testing.assert_array_equal(follower_state(a, aid_a), follower_state(b, aid_b))
+    a.step(brake)
+    b.step(throttle)
+    assert follower_state(a, aid_a)[3] < follower_state(b, aid_b)[3]
