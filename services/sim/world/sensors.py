@@ -74,6 +74,24 @@ LAMP_VIEW_RAD = math.radians(60.0)
 LAMP_RANGE_M = 60.0
 
 
+_X0, _Y0, _X1, _Y1, _EX, _EY, _LOX, _LOY, _HIX, _HIY, _INNER = range(11)
+"""Rows of an edge table: end points, direction (end - start), bounding box
+and, for polygon edges, the cross product that is positive on the side the
+polygon lies on when it winds counter-clockwise (see :meth:`Scene.facing`)."""
+_BOX_X = np.array([1.0, -1.0, -1.0, 1.0])
+_BOX_Y = np.array([1.0, 1.0, -1.0, -1.0])
+"""Signs of a box's half length and half width at its corners, counter-
+clockwise from front-left (the order of ``box_corners``)."""
+_NEXT_CORNER = np.array([1, 2, 3, 0])
+_STOP_PATTERN = np.array([STOP_RED, STOP_WHITE, STOP_RED])
+_LAMP_PATTERN = {state: np.array([rgb, rgb]) for state, rgb in LAMP_RGB.items()}
+"""Colours across a device's width in a camera strip."""
+_STATIC_MARGIN_M = 10.0
+"""The static scene near the ego is chosen this much wider than asked, and
+chosen again once the ego is more than this less a metre from where it was
+chosen."""
+
+
 @dataclass
 class Scene:
     """Edges the rays can hit: (S, 4) segments with colour and a static flag.
@@ -103,6 +121,34 @@ class Scene:
         seg = np.concatenate((a, b), axis=-1).reshape(-1, 4).astype(np.float32)
         col = np.repeat(np.asarray(colours, np.float32), corners.shape[1], axis=0)
         return Scene(seg, col, np.full(len(seg), static), int(corners.shape[1]))
+
+    @staticmethod
+    def oriented_boxes(
+        x: np.ndarray,
+        y: np.ndarray,
+        yaw: np.ndarray,
+        length: np.ndarray,
+        width: np.ndarray,
+        colours: np.ndarray,
+        static: bool,
+    ) -> Scene:
+        """Edges of (N,) boxes centred at (x, y) and turned by ``yaw``.
+
+        The same scene as ``Scene.boxes(box_corners(x, y, yaw, length,
+        width), colours, static)``, corner for corner with the same float64
+        arithmetic, in a few array operations: this runs for every actor
+        near the ego every tick.
+        """
+        n = len(x)
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        along = (length / 2.0)[:, None] * _BOX_X
+        across = (width / 2.0)[:, None] * _BOX_Y
+        seg = np.empty((n, 4, 4), np.float32)
+        seg[:, :, 0] = x[:, None] + along * c - across * s
+        seg[:, :, 1] = y[:, None] + along * s + across * c
+        seg[:, :, 2:] = seg[:, _NEXT_CORNER, :2]
+        col = np.repeat(np.asarray(colours, np.float32), 4, axis=0)
+        return Scene(seg.reshape(-1, 4), col, np.full(4 * n, static), 4)
 
     @staticmethod
     def join(*parts: Scene) -> Scene:
@@ -135,20 +181,116 @@ class Scene:
         with the other edges gone (about half of them). A polygon that holds
         the viewpoint keeps all its edges.
         """
-        k = self.sides
-        if k == 0 or len(self.segments) == 0:
+        if self.sides == 0 or len(self.segments) == 0:
             return self
-        seg = self.segments.reshape(-1, k, 4)
-        ax, ay = seg[:, :, 0], seg[:, :, 1]
-        ex, ey = seg[:, :, 2] - ax, seg[:, :, 3] - ay
-        cx = ax.mean(axis=1, keepdims=True)
-        cy = ay.mean(axis=1, keepdims=True)
-        view = ex * (np.float32(y) - ay) - ey * (np.float32(x) - ax)
-        inner = ex * (cy - ay) - ey * (cx - ax)
-        front = view * inner < 0.0
-        front |= ~front.any(axis=1, keepdims=True)
-        keep = front.reshape(-1)
+        edges = _Edges.of(self)
+        keep = edges.front(np.array([[x, y]], np.float32))[0].reshape(-1)
         return Scene(self.segments[keep], self.colours[keep], self.static[keep])
+
+
+class _Edges:
+    """A scene's edges as the columns of one table (rows ``_X0`` ...
+    ``_INNER``), so that each test on them is one array operation.
+
+    Polygons are ``k`` consecutive edges; a scene without polygons
+    (``sides`` 0) counts each edge as a polygon of its own (``k`` 1).
+    """
+
+    __slots__ = ("colours", "k", "rows", "sides", "static")
+
+    def __init__(
+        self, rows: np.ndarray, colours: np.ndarray, static: np.ndarray, sides: int
+    ) -> None:
+        self.rows = rows
+        self.colours = colours
+        self.static = static
+        self.sides = sides
+        self.k = sides or 1
+
+    @staticmethod
+    def of(scene: Scene) -> _Edges:
+        seg = np.ascontiguousarray(scene.segments)
+        rows = _edge_rows(seg)
+        k = scene.sides
+        if k:
+            # each polygon's centre at its edges, summed corner after corner
+            # as the x.mean(axis=1) of Scene.facing always did
+            sums = np.add.reduce(rows[_X0 : _Y0 + 1].reshape(2, -1, k), axis=2)
+            cx, cy = np.repeat(sums / k, k, axis=1)
+            r = rows
+            rows[_INNER] = r[_EX] * (cy - r[_Y0]) - r[_EY] * (cx - r[_X0])
+        return _Edges(rows, scene.colours, scene.static, scene.sides)
+
+    @property
+    def polygons(self) -> int:
+        return self.rows.shape[1] // self.k
+
+    def subset(self, polygons: np.ndarray) -> _Edges:
+        """The polygons where the (P,) mask ``polygons`` holds."""
+        keep = np.repeat(polygons, self.k)
+        return _Edges(
+            self.rows[:, keep], self.colours[keep], self.static[keep], self.sides
+        )
+
+    @staticmethod
+    def join(first: _Edges, then: _Edges) -> _Edges:
+        """Both tables, ``first``'s edges first (the two have equal sides)."""
+        return _Edges(
+            np.concatenate((first.rows, then.rows), axis=1),
+            np.concatenate((first.colours, then.colours)),
+            np.concatenate((first.static, then.static)),
+            first.sides,
+        )
+
+    def near(self, x: float, y: float, radius: float) -> np.ndarray:
+        """(P,): the polygons :meth:`SensorRig.near_scene` keeps."""
+        r = self.rows
+        edge = (
+            (r[_HIX] > x - radius)
+            & (r[_LOX] < x + radius)
+            & (r[_HIY] > y - radius)
+            & (r[_LOY] < y + radius)
+        )
+        return np.logical_or.reduce(edge.reshape(-1, self.k), axis=1)
+
+    def front(self, views: np.ndarray) -> np.ndarray:
+        """(V, P, k): the edges :meth:`Scene.facing` keeps for each of the
+        (V, 2) float32 viewpoints."""
+        if not self.sides:
+            return np.ones((len(views), self.rows.shape[1], 1), bool)
+        r = self.rows
+        view = r[_EX] * (views[:, 1:] - r[_Y0]) - r[_EY] * (views[:, :1] - r[_X0])
+        front = (view * r[_INNER] < 0.0).reshape(len(views), -1, self.k)
+        front |= ~np.logical_or.reduce(front, axis=2, keepdims=True)
+        return front
+
+    @staticmethod
+    def visible(near: np.ndarray, front: np.ndarray) -> np.ndarray:
+        """Indices of the edges in ``front`` (P, k) of the ``near`` polygons."""
+        return np.flatnonzero(front & near[:, None])
+
+
+def _edge_rows(seg: np.ndarray) -> np.ndarray:
+    """The (11, S) edge table of (S, 4) segments (``_INNER`` left 0)."""
+    rows = np.zeros((11, len(seg)), seg.dtype)
+    rows[:4] = seg.T
+    np.subtract(rows[2:4], rows[0:2], out=rows[_EX : _EY + 1])
+    np.minimum(rows[0:2], rows[2:4], out=rows[_LOX : _LOY + 1])
+    np.maximum(rows[0:2], rows[2:4], out=rows[_HIX : _HIY + 1])
+    return rows
+
+
+@dataclass
+class _StaticCache:
+    """The static scene's edge table and the part of it near a centre."""
+
+    scene: Scene
+    segments: np.ndarray
+    edges: _Edges
+    radius: float
+    x: float = math.nan
+    y: float = math.nan
+    near: _Edges | None = None
 
 
 @dataclass
@@ -167,34 +309,73 @@ def cast(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """First segment along each ray: distance, index (-1: none) and, when
     ``static`` flags are given, the distance to the first static segment."""
-    n = len(angles)
-    if len(seg) == 0:
+    dist, _hit, idx, static_dist = _first_hits(
+        float(origin[0]), float(origin[1]), angles, _edge_rows(seg), max_range, static
+    )
+    assert idx is not None
+    return dist, idx, static_dist
+
+
+def _first_hits(
+    ox: float,
+    oy: float,
+    angles: np.ndarray,
+    rows: np.ndarray,
+    max_range: float,
+    static: np.ndarray | None = None,
+    with_index: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Rays from (ox, oy) against the edges of table ``rows``: distance to the
+    first hit (``max_range``: none), whether there is one, the edge's index
+    (-1: none; None unless ``with_index``) and, given ``static`` flags, the
+    distance to the first static edge.
+
+    The arrays are (edges, rays) so that the long axis is the inner one."""
+    n, s = len(angles), rows.shape[1]
+    if s == 0:
         full = np.full(n, max_range, np.float32)
-        return full, np.full(n, -1), (full.copy() if static is not None else None)
-    ox, oy = float(origin[0]), float(origin[1])
-    dx = np.cos(angles).astype(np.float32)[:, None]
-    dy = np.sin(angles).astype(np.float32)[:, None]
-    ax = seg[None, :, 0] - np.float32(ox)
-    ay = seg[None, :, 1] - np.float32(oy)
-    ex = (seg[:, 2] - seg[:, 0])[None, :]
-    ey = (seg[:, 3] - seg[:, 1])[None, :]
+        return (
+            full,
+            np.zeros(n, bool),
+            np.full(n, -1),
+            full.copy() if static is not None else None,
+        )
+    dx = np.cos(angles).astype(np.float32)
+    dy = np.sin(angles).astype(np.float32)
+    ax = (rows[_X0] - np.float32(ox))[:, None]
+    ay = (rows[_Y0] - np.float32(oy))[:, None]
+    ex, ey = rows[_EX, :, None], rows[_EY, :, None]
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / (dx * ey - dy * ex)
+        inv = 1.0 / (ey * dx - ex * dy)
         t = (ax * ey - ay * ex) * inv
         u = (ax * dy - ay * dx) * inv
-    t[~((u >= 0.0) & (u <= 1.0) & (t > 0.05) & (t < max_range))] = np.inf
-    idx = np.argmin(t, axis=1)
-    best = t[np.arange(n), idx]
-    hit = np.isfinite(best)
+    # hits beyond max_range are left in: a nearest one there means no hit
+    ok = (u >= 0.0) & (u <= 1.0) & (t > 0.05)
+    best = np.minimum.reduce(t, axis=0, where=ok, initial=np.inf)
+    hit = best < max_range
     dist = np.where(hit, best, max_range).astype(np.float32)
+    idx = None
+    if with_index and s < 256:
+        # the first edge at the nearest distance (what argmin finds), as
+        # the largest of the countdown s, s - 1, ... over those edges
+        countdown = np.arange(s, 0, -1, dtype=np.uint8)[:, None]
+        nearest = (t == best) & ok
+        last = np.maximum.reduce(nearest.view(np.uint8) * countdown, axis=0)
+        idx = np.where(hit, s - last.astype(np.intp), -1)
+    elif with_index:
+        idx = np.where(hit, np.where(ok, t, np.inf).argmin(axis=0), -1)
     static_dist = None
     if static is not None:
         if static.any():
-            ts = t[:, static].min(axis=1)
-            static_dist = np.where(np.isfinite(ts), ts, max_range).astype(np.float32)
+            first = np.minimum.reduce(
+                t[static], axis=0, where=ok[static], initial=np.inf
+            )
+            static_dist = np.where(first < max_range, first, max_range).astype(
+                np.float32
+            )
         else:
             static_dist = np.full(n, max_range, np.float32)
-    return dist, np.where(hit, idx, -1), static_dist
+    return dist, hit, idx, static_dist
 
 
 class SensorRig:
@@ -217,12 +398,26 @@ class SensorRig:
             np.float32
         )
         self.ground_mask = np.hypot(self.bev_x, self.bev_y) <= spec.ground_range_m
+        # the pixels of the ground channel that can be non-zero; bev_x varies
+        # along rows only and bev_y along columns only
+        in_rows = np.flatnonzero(self.ground_mask.any(axis=1))
+        in_cols = np.flatnonzero(self.ground_mask.any(axis=0))
+        self._ground_box = (
+            (slice(in_rows[0], in_rows[-1] + 1), slice(in_cols[0], in_cols[-1] + 1))
+            if len(in_rows)
+            else (slice(0, 0), slice(0, 0))
+        )
+        self._ground_box_x = self.bev_x[self._ground_box].copy()
+        self._ground_box_y = self.bev_y[self._ground_box].copy()
+        self._ground_box_mask = self.ground_mask[self._ground_box]
         self.history: deque[np.ndarray] = deque(maxlen=spec.history_ticks + 1)
         self.ray_angles = np.linspace(
             -math.pi, math.pi, spec.lidar_rays, endpoint=False
         )
         half = math.radians(spec.camera_fov_deg) / 2
         self.cam_angles = np.linspace(half, -half, spec.camera_px)
+        self._mounts = np.radians(np.array(spec.camera_yaws_deg))
+        self._ego_px = np.array([spec.bev_ego_row_px, spec.bev_ego_col_px], float)
         self._bev = np.zeros((3, spec.bev_px, spec.bev_px), np.uint8)
         poses = [lamp for g in town.signal_groups for lamp in g.lamps] + [
             s.sign for s in town.stop_signs
@@ -235,109 +430,247 @@ class SensorRig:
             dtype=np.int64,
         )
         """Signal group of each device (-1: a stop sign)."""
+        self._static: _StaticCache | None = None
 
     def reset(self) -> None:
         self.history.clear()
 
+    def sense(
+        self,
+        x: float,
+        y: float,
+        yaw: float,
+        static: Scene,
+        static_radius: float,
+        dynamic: Scene,
+        signal_states: np.ndarray,
+    ) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The BEV (:meth:`bev`) and camera strips (:meth:`cameras`) in the
+        scene ``Scene.join(near_scene(static, x, y, static_radius),
+        dynamic)``.
+
+        The same readings as building that scene and calling both, but the
+        static scene's edge table is kept from call to call (``static`` is
+        taken as unchanging while it is the same object) and is narrowed
+        down to the ego's surroundings only every few metres.
+        """
+        if (
+            static.sides != dynamic.sides
+            or static.segments.dtype != dynamic.segments.dtype
+        ):
+            scene = Scene.join(self.near_scene(static, x, y, static_radius), dynamic)
+            return (
+                self.bev(x, y, yaw, scene),
+                self.cameras(x, y, yaw, scene, signal_states),
+            )
+        spec = self.spec
+        near_static = self._static_near(static, x, y, static_radius)
+        moving = _Edges.of(dynamic)
+        edges = _Edges.join(near_static, moving)
+        in_scene = np.concatenate(
+            (near_static.near(x, y, static_radius), np.ones(moving.polygons, bool))
+        )
+        origin = self._camera_origin(x, y, yaw)
+        front = edges.front(np.array([[x, y], origin], np.float32))
+        seen = edges.visible(in_scene & edges.near(x, y, spec.lidar_range_m), front[0])
+        bev = self._bev_image(x, y, yaw, self._sweep(x, y, yaw, edges.rows[:, seen]))
+        seen = edges.visible(
+            in_scene & edges.near(origin[0], origin[1], spec.camera_range_m), front[1]
+        )
+        strips = self._strips(
+            yaw,
+            origin,
+            edges.rows[:, seen],
+            edges.colours[seen],
+            edges.static[seen],
+            signal_states,
+        )
+        return bev, strips
+
+    def _static_near(self, static: Scene, x: float, y: float, radius: float) -> _Edges:
+        """The polygons of ``static`` within ``radius`` + _STATIC_MARGIN_M of
+        a centre less than _STATIC_MARGIN_M - 1 m from (x, y) in each axis,
+        which holds all that come within ``radius`` of (x, y): what the box
+        test keeps around (x, y) is a subset (the metre absorbs rounding)."""
+        cache = self._static
+        if (
+            cache is None
+            or cache.scene is not static
+            or cache.segments is not static.segments
+            or cache.radius != radius
+        ):
+            cache = _StaticCache(static, static.segments, _Edges.of(static), radius)
+            self._static = cache
+        reach = _STATIC_MARGIN_M - 1.0
+        if cache.near is None or abs(x - cache.x) > reach or abs(y - cache.y) > reach:
+            cache.x, cache.y = float(x), float(y)
+            cache.near = cache.edges.subset(
+                cache.edges.near(cache.x, cache.y, radius + _STATIC_MARGIN_M)
+            )
+        return cache.near
+
     # -- LiDAR -----------------------------------------------------------------
     def lidar(self, x: float, y: float, yaw: float, scene: Scene) -> np.ndarray:
         """Hit points of one sweep, world frame (H, 2)."""
+        edges = _Edges.of(scene)
+        seen = edges.visible(
+            edges.near(x, y, self.spec.lidar_range_m),
+            edges.front(np.array([[x, y]], np.float32))[0],
+        )
+        return self._sweep(x, y, yaw, edges.rows[:, seen])
+
+    def _sweep(self, x: float, y: float, yaw: float, rows: np.ndarray) -> np.ndarray:
+        """Hit points (H, 2) of one sweep against the edges of table ``rows``."""
         spec = self.spec
         angles = self.ray_angles + yaw
-        near = self.near_scene(scene, x, y, spec.lidar_range_m).facing(x, y)
-        dist, idx, _ = cast(np.array([x, y]), angles, near.segments, spec.lidar_range_m)
-        hit = idx >= 0
+        dist, hit, _, _ = _first_hits(
+            x, y, angles, rows, spec.lidar_range_m, with_index=False
+        )
         keep = hit & (self.rng.random(len(angles)) > spec.lidar_dropout)
-        d = dist[keep] + self.rng.normal(0.0, spec.lidar_noise_m, int(keep.sum()))
+        d = dist[keep] + self.rng.normal(
+            0.0, spec.lidar_noise_m, int(np.count_nonzero(keep))
+        )
         a = angles[keep]
-        return np.column_stack((x + d * np.cos(a), y + d * np.sin(a)))
+        hits = np.empty((len(a), 2))
+        hits[:, 0] = x + d * np.cos(a)
+        hits[:, 1] = y + d * np.sin(a)
+        return hits
 
     def _splat(
-        self, channel: np.ndarray, pts: np.ndarray, x: float, y: float, yaw: float
+        self,
+        channels: np.ndarray,
+        sweeps: tuple[np.ndarray, ...],
+        x: float,
+        y: float,
+        yaw: float,
     ) -> None:
+        """Each sweep's hits per pixel into its channel (one of ``channels``):
+        128 for one hit, 255 for more."""
         spec = self.spec
-        channel[:] = 0
-        if len(pts) == 0:
-            return
+        px = spec.bev_px
         c, s = math.cos(yaw), math.sin(yaw)
+        pts = np.concatenate(sweeps)
         dx, dy = pts[:, 0] - x, pts[:, 1] - y
         ex = dx * c + dy * s
         ey = -dx * s + dy * c
         row = np.floor(spec.bev_ego_row_px - ex / spec.bev_m_per_px).astype(np.int64)
         col = np.floor(spec.bev_ego_col_px - ey / spec.bev_m_per_px).astype(np.int64)
-        ok = (row >= 0) & (row < spec.bev_px) & (col >= 0) & (col < spec.bev_px)
-        flat = row[ok] * spec.bev_px + col[ok]
-        counts = np.bincount(flat, minlength=spec.bev_px * spec.bev_px)
+        # negative rows and columns wrap round to huge unsigned ones
+        inside = (row.view(np.uint64) < px) & (col.view(np.uint64) < px)
+        flat = row * px + col
+        start = 0
+        for k, sweep in enumerate(sweeps):
+            flat[start : start + len(sweep)] += k * px * px
+            start += len(sweep)
+        flat = flat[inside]
+        counts = channels.reshape(-1)
+        counts[:] = 0
+        counts[flat] = 128
         # TransFuser clips at 5 hits per pixel; a 2D sweep rarely exceeds 2
-        channel.reshape(-1)[:] = np.minimum(counts * 128, 255).astype(np.uint8)
+        flat.sort()
+        counts[flat[1:][flat[1:] == flat[:-1]]] = 255
 
     def bev(self, x: float, y: float, yaw: float, scene: Scene) -> np.ndarray:
         """The (3, 128, 128) uint8 BEV histogram for the ego at (x, y, yaw)."""
-        spec = self.spec
-        hits = self.lidar(x, y, yaw, scene)
+        return self._bev_image(x, y, yaw, self.lidar(x, y, yaw, scene))
+
+    def _bev_image(
+        self, x: float, y: float, yaw: float, hits: np.ndarray
+    ) -> np.ndarray:
+        """The BEV histogram of this sweep's ``hits`` (kept in the history)."""
         self.history.append(hits)
         out = self._bev
-        self._splat(out[0], hits, x, y, yaw)
-        self._splat(out[1], self.history[0], x, y, yaw)
+        self._splat(out[:2], (hits, self.history[0]), x, y, yaw)
+        self._ground(out[2], x, y, yaw)
+        return out.copy()
+
+    def _ground(self, out: np.ndarray, x: float, y: float, yaw: float) -> None:
+        """The ground channel: the town raster under the BEV within range."""
+        spec = self.spec
         c, s = math.cos(yaw), math.sin(yaw)
         res = spec.bev_m_per_px
-        gx = ((self.bev_x * c - self.bev_y * s) + (x - self.ground_origin[0])) / res
-        gy = ((self.bev_x * s + self.bev_y * c) + (y - self.ground_origin[1])) / res
+        h, w = self.ground.shape
+        reach = spec.ground_range_m + 1.0
+        gx0 = x - self.ground_origin[0]
+        gy0 = y - self.ground_origin[1]
+        if reach <= gx0 <= w * res - reach and reach <= gy0 <= h * res - reach:
+            # every pixel within ground range lies inside the raster: no
+            # bounds to test (the metre is far more than rounding can move)
+            bx, by = self._ground_box_x, self._ground_box_y
+            ix = (((bx * c - by * s) + gx0) / res).astype(np.int32)
+            iy = (((bx * s + by * c) + gy0) / res).astype(np.int32)
+            ground = self._ground_flat.take(iy * w + ix, mode="clip")
+            out[:] = 0
+            np.multiply(ground, self._ground_box_mask, out=out[self._ground_box])
+            return
+        gx = ((self.bev_x * c - self.bev_y * s) + gx0) / res
+        gy = ((self.bev_x * s + self.bev_y * c) + gy0) / res
         ix = gx.astype(np.int32)
         iy = gy.astype(np.int32)
-        h, w = self.ground.shape
         ok = (gx >= 0) & (ix < w) & (gy >= 0) & (iy < h) & self.ground_mask
         flat = np.where(ok, iy * w + ix, 0)
         ground = self._ground_flat.take(flat)
         ground[~ok] = 0
-        out[2] = ground
-        return out.copy()
+        out[:] = ground.reshape(out.shape)
 
     # -- cameras -------------------------------------------------------------------
     def cameras(
         self, x: float, y: float, yaw: float, scene: Scene, signal_states: np.ndarray
     ) -> list[np.ndarray]:
         """Front, left and right strips, each (W, 4) float32."""
+        origin = self._camera_origin(x, y, yaw)
+        edges = _Edges.of(scene)
+        seen = edges.visible(
+            edges.near(origin[0], origin[1], self.spec.camera_range_m),
+            edges.front(np.array([origin], np.float32))[0],
+        )
+        return self._strips(
+            yaw,
+            origin,
+            edges.rows[:, seen],
+            edges.colours[seen],
+            edges.static[seen],
+            signal_states,
+        )
+
+    def _camera_origin(self, x: float, y: float, yaw: float) -> np.ndarray:
+        forward = self.spec.camera_forward_m
+        return np.array([x + forward * math.cos(yaw), y + forward * math.sin(yaw)])
+
+    def _strips(
+        self,
+        yaw: float,
+        origin: np.ndarray,
+        rows: np.ndarray,
+        colours: np.ndarray,
+        static: np.ndarray,
+        signal_states: np.ndarray,
+    ) -> list[np.ndarray]:
+        """The camera strips from ``origin`` against the edges of table
+        ``rows`` with their ``colours`` and ``static`` flags."""
         spec = self.spec
-        origin = np.array(
-            [
-                x + spec.camera_forward_m * math.cos(yaw),
-                y + spec.camera_forward_m * math.sin(yaw),
-            ]
+        angles = (self.cam_angles[None, :] + (yaw + self._mounts)[:, None]).reshape(-1)
+        dist, hit, idx, static_depth = _first_hits(
+            origin[0], origin[1], angles, rows, spec.camera_range_m, static
         )
-        near = self.near_scene(scene, origin[0], origin[1], spec.camera_range_m)
-        near = near.facing(float(origin[0]), float(origin[1]))
-        mounts = np.radians(np.array(spec.camera_yaws_deg))
-        angles = (self.cam_angles[None, :] + (yaw + mounts)[:, None]).reshape(-1)
-        dist, idx, static_depth = cast(
-            origin, angles, near.segments, spec.camera_range_m, near.static
-        )
-        assert static_depth is not None
-        hit = idx >= 0
-        rgb = np.broadcast_to(SKY, (len(angles), 3)).copy()
+        assert idx is not None and static_depth is not None
+        pixels = np.empty((len(angles), 4), np.float32)
         if hit.any():
-            rgb = np.where(hit[:, None], near.colours[np.maximum(idx, 0)], SKY)
-            seg = near.segments[np.maximum(idx, 0)]
-            normal = (
-                np.arctan2(seg[:, 3] - seg[:, 1], seg[:, 2] - seg[:, 0]) + math.pi / 2
-            )
+            i = np.maximum(idx, 0)
+            normal = np.arctan2(rows[_EY][i], rows[_EX][i]) + math.pi / 2
             shade = (0.55 + 0.45 * np.abs(np.cos(normal - angles))).astype(np.float32)
-            rgb = np.where(hit[:, None], rgb * shade[:, None], rgb)
+            shade[~hit] = 1.0
+            # channel by channel (rays along the inner axis); misses see the sky
+            rgb = np.concatenate((colours.T, SKY[:, None]), axis=1).take(idx, axis=1)
+            for channel, value in enumerate(rgb * shade):
+                pixels[:, channel] = value
+        else:
+            pixels[:, :3] = SKY
+        pixels[:, 3] = dist
+        axes = [yaw + float(mount) for mount in self._mounts]
+        self._overlay_devices(pixels, origin, axes, static_depth, signal_states)
         w = spec.camera_px
-        strips = []
-        for k, mount in enumerate(mounts):
-            pixels = np.empty((w, 4), np.float32)
-            pixels[:, :3] = rgb[k * w : (k + 1) * w]
-            pixels[:, 3] = dist[k * w : (k + 1) * w]
-            self._overlay_devices(
-                pixels,
-                origin,
-                yaw + float(mount),
-                static_depth[k * w : (k + 1) * w],
-                signal_states,
-            )
-            strips.append(pixels)
-        return strips
+        return [pixels[k * w : (k + 1) * w] for k in range(len(axes))]
 
     @staticmethod
     def near_scene(scene: Scene, x: float, y: float, radius: float) -> Scene:
@@ -365,10 +698,13 @@ class SensorRig:
         self,
         pixels: np.ndarray,
         origin: np.ndarray,
-        axis: float,
+        axes: list[float],
         static_depth: np.ndarray,
         signal_states: np.ndarray,
     ) -> None:
+        """Paints the lamps and stop signs into the strips (one after another
+        in ``pixels`` and ``static_depth``) of the cameras looking along
+        ``axes``; only buildings and props (``static_depth``) hide them."""
         if len(self._device_pose) == 0:
             return
         half = math.radians(self.spec.camera_fov_deg) / 2
@@ -376,34 +712,34 @@ class SensorRig:
         rel = self._device_pose[:, :2] - origin
         dist = np.hypot(rel[:, 0], rel[:, 1])
         bearing = np.arctan2(rel[:, 1], rel[:, 0])
-        off_axis = (bearing - axis + math.pi) % (2 * math.pi) - math.pi
-        facing = (self._device_pose[:, 2] - bearing + 2 * math.pi) % (
+        ahead = np.flatnonzero((dist < LAMP_RANGE_M) & (dist > 1.0))
+        if len(ahead) == 0:
+            return
+        facing = (self._device_pose[ahead, 2] - bearing[ahead] + 2 * math.pi) % (
             2 * math.pi
         ) - math.pi
-        seen = (
-            (dist < LAMP_RANGE_M)
-            & (dist > 1.0)
-            & (np.abs(off_axis) <= half)
-            & (np.abs(facing) <= LAMP_VIEW_RAD)
-        )
-        for k in np.flatnonzero(seen):
-            group = self._device_group[k]
+        ahead = ahead[np.abs(facing) <= LAMP_VIEW_RAD]
+        off_axis = (bearing[ahead] - np.array(axes)[:, None] + math.pi) % (
+            2 * math.pi
+        ) - math.pi
+        for cam, k in zip(*np.nonzero(np.abs(off_axis) <= half), strict=True):
+            group = self._device_group[ahead[k]]
             if group >= 0:
-                colour = LAMP_RGB[SignalState(int(signal_states[group]))]
-                pattern = [colour, colour]
+                pattern = _LAMP_PATTERN[SignalState(int(signal_states[group]))]
             else:
-                pattern = [STOP_RED, STOP_WHITE, STOP_RED]
-            d = float(dist[k])
-            col = round((half - float(off_axis[k])) / (2 * half) * (w - 1))
+                pattern = _STOP_PATTERN
+            d = float(dist[ahead[k]])
+            col = round((half - float(off_axis[cam, k])) / (2 * half) * (w - 1))
             width = max(len(pattern), round(math.atan2(0.8, d) / (2 * half) * w))
             start = col - width // 2
-            for j in range(width):
-                c = start + j
-                if 0 <= c < w and d < static_depth[c]:
-                    pixels[c, :3] = pattern[
-                        min(j * len(pattern) // width, len(pattern) - 1)
-                    ]
-                    pixels[c, 3] = d
+            j = np.arange(max(0, -start), min(width, w - start))
+            c = cam * w + start + j
+            shown = d < static_depth[c]
+            c, j = c[shown], j[shown]
+            pixels[c, :3] = pattern[
+                np.minimum(j * len(pattern) // width, len(pattern) - 1)
+            ]
+            pixels[c, 3] = d
 
     # -- proprioception ------------------------------------------------------------
     def gnss(self, x: float, y: float, yaw: float) -> tuple[float, float, float]:

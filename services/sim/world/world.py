@@ -872,17 +872,18 @@ class World:
         """Boxes of every moving actor but the ego (props are in the static scene)."""
         keep = actors["ids"] != EGO_ID
         keep &= actors["kinds"] != int(ActorKind.STATIC)
-        corners = box_corners(
+        colours = (
+            actors["colours"] if "colours" in actors else self._actor_colours(actors)
+        )
+        return Scene.oriented_boxes(
             actors["x"][keep],
             actors["y"][keep],
             actors["yaw"][keep],
             actors["length"][keep],
             actors["width"][keep],
+            colours[keep],
+            False,
         )
-        colours = (
-            actors["colours"] if "colours" in actors else self._actor_colours(actors)
-        )
-        return Scene.boxes(corners, colours[keep], False)
 
     def _actor_colours(self, actors: dict[str, np.ndarray]) -> np.ndarray:
         tr = self.traffic
@@ -903,14 +904,20 @@ class World:
         spec = self.config.sensors
         radius = max(spec.lidar_range_m, spec.camera_range_m + spec.camera_forward_m)
         near = np.hypot(actors["x"] - e.x, actors["y"] - e.y) < radius + 10.0
-        local = {k: (v[near] if k != "slots" else v) for k, v in actors.items()}
+        local = {
+            k: actors[k][near]
+            for k in ("ids", "kinds", "x", "y", "yaw", "length", "width")
+        }
         local["colours"] = self._actor_colours(actors)[near]
-        scene = Scene.join(
-            SensorRig.near_scene(self._scene_static, e.x, e.y, radius),
+        bev, cams = self.sensors.sense(
+            e.x,
+            e.y,
+            e.yaw,
+            self._scene_static,
+            radius,
             self.dynamic_scene(local),
+            self._signals,
         )
-        bev = self.sensors.bev(e.x, e.y, e.yaw, scene)
-        cams = self.sensors.cameras(e.x, e.y, e.yaw, scene, self._signals)
         return SensorReading(
             bev=bev,
             cameras=cams,
