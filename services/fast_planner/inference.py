@@ -98,8 +98,9 @@ def freeze_network(
     measured, the frozen graph ran faster that way than channels-last.
     TorchScript is deprecated in favour of ``torch.compile`` and
     ``torch.export``, but neither serves here: ``torch.compile`` needs a C++
-    toolchain and minutes of compiling on two cores at every start, and the
-    module of ``torch.export`` ran no faster than the eager network. Its
+    toolchain and compiled for 41 s at its first call on two cores, then
+    ran no faster than this graph, and the module of ``torch.export`` ran
+    no faster than the eager network. Its
     deprecation warning is silenced for these two calls only, as are the
     tracer's notes on shape checks it records as constants (the shapes are
     fixed).

@@ -86,10 +86,30 @@ _NEXT_CORNER = np.array([1, 2, 3, 0])
 _STOP_PATTERN = np.array([STOP_RED, STOP_WHITE, STOP_RED])
 _LAMP_PATTERN = {state: np.array([rgb, rgb]) for state, rgb in LAMP_RGB.items()}
 """Colours across a device's width in a camera strip."""
-_STATIC_MARGIN_M = 10.0
-"""The static scene near the ego is chosen this much wider than asked, and
-chosen again once the ego is more than this less a metre from where it was
-chosen."""
+_MARGIN_M = 10.0
+"""The static scene and the devices near the ego are chosen this much wider
+than asked, and chosen again once the ego is more than this less a metre
+from where they were chosen."""
+
+
+def _box_corners(
+    x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray
+) -> np.ndarray:
+    """(2, N, 4) corner x and y of oriented boxes, counter-clockwise from
+    front-left: ``box_corners`` with the same arithmetic per corner."""
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    along = (length / 2.0)[:, None] * _BOX_X
+    across = (width / 2.0)[:, None] * _BOX_Y
+    corners = np.empty((2, len(x), 4))
+    np.subtract(x[:, None] + along * c, across * s, out=corners[0])
+    np.add(y[:, None] + along * s, across * c, out=corners[1])
+    return corners
+
+
+def _compared(value: float, dtype: np.dtype) -> float:
+    """The number an array of ``dtype`` is compared with in ``array > value``:
+    numpy first rounds a Python number to the array's dtype, not a numpy one."""
+    return float(dtype.type(value)) if type(value) in (int, float) else float(value)
 
 
 @dataclass
@@ -135,20 +155,15 @@ class Scene:
         """Edges of (N,) boxes centred at (x, y) and turned by ``yaw``.
 
         The same scene as ``Scene.boxes(box_corners(x, y, yaw, length,
-        width), colours, static)``, corner for corner with the same float64
-        arithmetic, in a few array operations: this runs for every actor
-        near the ego every tick.
+        width), colours, static)`` in a few array operations: this runs for
+        the actors near the ego every tick.
         """
-        n = len(x)
-        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        along = (length / 2.0)[:, None] * _BOX_X
-        across = (width / 2.0)[:, None] * _BOX_Y
-        seg = np.empty((n, 4, 4), np.float32)
-        seg[:, :, 0] = x[:, None] + along * c - across * s
-        seg[:, :, 1] = y[:, None] + along * s + across * c
+        corners = _box_corners(x, y, yaw, length, width)
+        seg = np.empty((len(x), 4, 4), np.float32)
+        seg[:, :, 0], seg[:, :, 1] = corners
         seg[:, :, 2:] = seg[:, _NEXT_CORNER, :2]
         col = np.repeat(np.asarray(colours, np.float32), 4, axis=0)
-        return Scene(seg.reshape(-1, 4), col, np.full(4 * n, static), 4)
+        return Scene(seg.reshape(-1, 4), col, np.full(4 * len(x), static), 4)
 
     @staticmethod
     def join(*parts: Scene) -> Scene:
@@ -209,17 +224,26 @@ class _Edges:
 
     @staticmethod
     def of(scene: Scene) -> _Edges:
-        seg = np.ascontiguousarray(scene.segments)
-        rows = _edge_rows(seg)
-        k = scene.sides
-        if k:
+        rows = np.empty((11, len(scene.segments)), scene.segments.dtype)
+        rows[:4] = scene.segments.T
+        _Edges._derive(rows, scene.sides)
+        return _Edges(rows, scene.colours, scene.static, scene.sides)
+
+    @staticmethod
+    def _derive(rows: np.ndarray, sides: int) -> None:
+        """Fills in the rows after the end points."""
+        np.subtract(rows[_X1 : _Y1 + 1], rows[_X0 : _Y0 + 1], out=rows[_EX : _EY + 1])
+        np.minimum(rows[_X0 : _Y0 + 1], rows[_X1 : _Y1 + 1], out=rows[_LOX : _LOY + 1])
+        np.maximum(rows[_X0 : _Y0 + 1], rows[_X1 : _Y1 + 1], out=rows[_HIX : _HIY + 1])
+        if sides:
             # each polygon's centre at its edges, summed corner after corner
             # as the x.mean(axis=1) of Scene.facing always did
-            sums = np.add.reduce(rows[_X0 : _Y0 + 1].reshape(2, -1, k), axis=2)
-            cx, cy = np.repeat(sums / k, k, axis=1)
+            sums = np.add.reduce(rows[_X0 : _Y0 + 1].reshape(2, -1, sides), axis=2)
+            cx, cy = np.repeat(sums / sides, sides, axis=1)
             r = rows
             rows[_INNER] = r[_EX] * (cy - r[_Y0]) - r[_EY] * (cx - r[_X0])
-        return _Edges(rows, scene.colours, scene.static, scene.sides)
+        else:
+            rows[_INNER] = 0.0
 
     @property
     def polygons(self) -> int:
@@ -242,16 +266,17 @@ class _Edges:
             first.sides,
         )
 
-    def near(self, x: float, y: float, radius: float) -> np.ndarray:
-        """(P,): the polygons :meth:`SensorRig.near_scene` keeps."""
+    def near(self, *squares: tuple[float, float, float]) -> np.ndarray:
+        """(len(squares), P): for each (x, y, radius) the polygons that
+        :meth:`SensorRig.near_scene` keeps, with its comparisons."""
         r = self.rows
-        edge = (
-            (r[_HIX] > x - radius)
-            & (r[_LOX] < x + radius)
-            & (r[_HIY] > y - radius)
-            & (r[_LOY] < y + radius)
+        lo = [[_compared(v - rad, r.dtype) for v in (x, y)] for x, y, rad in squares]
+        hi = [[_compared(v + rad, r.dtype) for v in (x, y)] for x, y, rad in squares]
+        edge = (r[_HIX : _HIY + 1] > np.array(lo)[:, :, None]) & (
+            r[_LOX : _LOY + 1] < np.array(hi)[:, :, None]
         )
-        return np.logical_or.reduce(edge.reshape(-1, self.k), axis=1)
+        edge = edge[:, 0] & edge[:, 1]
+        return np.logical_or.reduce(edge.reshape(len(squares), -1, self.k), axis=2)
 
     def front(self, views: np.ndarray) -> np.ndarray:
         """(V, P, k): the edges :meth:`Scene.facing` keeps for each of the
@@ -268,16 +293,6 @@ class _Edges:
     def visible(near: np.ndarray, front: np.ndarray) -> np.ndarray:
         """Indices of the edges in ``front`` (P, k) of the ``near`` polygons."""
         return np.flatnonzero(front & near[:, None])
-
-
-def _edge_rows(seg: np.ndarray) -> np.ndarray:
-    """The (11, S) edge table of (S, 4) segments (``_INNER`` left 0)."""
-    rows = np.zeros((11, len(seg)), seg.dtype)
-    rows[:4] = seg.T
-    np.subtract(rows[2:4], rows[0:2], out=rows[_EX : _EY + 1])
-    np.minimum(rows[0:2], rows[2:4], out=rows[_LOX : _LOY + 1])
-    np.maximum(rows[0:2], rows[2:4], out=rows[_HIX : _HIY + 1])
-    return rows
 
 
 @dataclass
@@ -309,9 +324,13 @@ def cast(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """First segment along each ray: distance, index (-1: none) and, when
     ``static`` flags are given, the distance to the first static segment."""
-    dist, _hit, idx, static_dist = _first_hits(
-        float(origin[0]), float(origin[1]), angles, _edge_rows(seg), max_range, static
-    )
+    rows = np.empty((11, len(seg)), seg.dtype)
+    rows[:4] = seg.T
+    _Edges._derive(rows, 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dist, _hit, idx, static_dist = _first_hits(
+            float(origin[0]), float(origin[1]), angles, rows, max_range, static
+        )
     assert idx is not None
     return dist, idx, static_dist
 
@@ -328,7 +347,9 @@ def _first_hits(
     """Rays from (ox, oy) against the edges of table ``rows``: distance to the
     first hit (``max_range``: none), whether there is one, the edge's index
     (-1: none; None unless ``with_index``) and, given ``static`` flags, the
-    distance to the first static edge.
+    distance to the first static edge. Call it under
+    ``np.errstate(divide="ignore", invalid="ignore")`` (edges parallel to a
+    ray divide by zero).
 
     The arrays are (edges, rays) so that the long axis is the inner one."""
     n, s = len(angles), rows.shape[1]
@@ -345,10 +366,9 @@ def _first_hits(
     ax = (rows[_X0] - np.float32(ox))[:, None]
     ay = (rows[_Y0] - np.float32(oy))[:, None]
     ex, ey = rows[_EX, :, None], rows[_EY, :, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / (ey * dx - ex * dy)
-        t = (ax * ey - ay * ex) * inv
-        u = (ax * dy - ay * dx) * inv
+    inv = 1.0 / (ey * dx - ex * dy)
+    t = (ax * ey - ay * ex) * inv
+    u = (ax * dy - ay * dx) * inv
     # hits beyond max_range are left in: a nearest one there means no hit
     ok = (u >= 0.0) & (u <= 1.0) & (t > 0.05)
     best = np.minimum.reduce(t, axis=0, where=ok, initial=np.inf)
@@ -398,8 +418,7 @@ class SensorRig:
             np.float32
         )
         self.ground_mask = np.hypot(self.bev_x, self.bev_y) <= spec.ground_range_m
-        # the pixels of the ground channel that can be non-zero; bev_x varies
-        # along rows only and bev_y along columns only
+        # the rows and columns of the BEV where the ground channel can be lit
         in_rows = np.flatnonzero(self.ground_mask.any(axis=1))
         in_cols = np.flatnonzero(self.ground_mask.any(axis=0))
         self._ground_box = (
@@ -411,13 +430,14 @@ class SensorRig:
         self._ground_box_y = self.bev_y[self._ground_box].copy()
         self._ground_box_mask = self.ground_mask[self._ground_box]
         self.history: deque[np.ndarray] = deque(maxlen=spec.history_ticks + 1)
+        """The hit points (2, H) of the latest sweeps."""
         self.ray_angles = np.linspace(
             -math.pi, math.pi, spec.lidar_rays, endpoint=False
         )
         half = math.radians(spec.camera_fov_deg) / 2
         self.cam_angles = np.linspace(half, -half, spec.camera_px)
         self._mounts = np.radians(np.array(spec.camera_yaws_deg))
-        self._ego_px = np.array([spec.bev_ego_row_px, spec.bev_ego_col_px], float)
+        self._ego_px = np.array([[spec.bev_ego_row_px], [spec.bev_ego_col_px]], float)
         self._bev = np.zeros((3, spec.bev_px, spec.bev_px), np.uint8)
         poses = [lamp for g in town.signal_groups for lamp in g.lamps] + [
             s.sign for s in town.stop_signs
@@ -430,6 +450,11 @@ class SensorRig:
             dtype=np.int64,
         )
         """Signal group of each device (-1: a stop sign)."""
+        self._device_yaws: list[float] = self._device_pose[:, 2].tolist()
+        self._device_groups: list[int] = self._device_group.tolist()
+        self._devices_at = (math.nan, math.nan)
+        self._devices_near = np.zeros(0, np.intp)
+        self._pattern_at: dict[tuple[int, int], np.ndarray] = {}
         self._static: _StaticCache | None = None
 
     def reset(self) -> None:
@@ -465,33 +490,44 @@ class SensorRig:
             )
         spec = self.spec
         near_static = self._static_near(static, x, y, static_radius)
-        moving = _Edges.of(dynamic)
-        edges = _Edges.join(near_static, moving)
-        in_scene = np.concatenate(
-            (near_static.near(x, y, static_radius), np.ones(moving.polygons, bool))
-        )
+        edges = _Edges.join(near_static, _Edges.of(dynamic))
         origin = self._camera_origin(x, y, yaw)
-        front = edges.front(np.array([[x, y], origin], np.float32))
-        seen = edges.visible(in_scene & edges.near(x, y, spec.lidar_range_m), front[0])
-        bev = self._bev_image(x, y, yaw, self._sweep(x, y, yaw, edges.rows[:, seen]))
-        seen = edges.visible(
-            in_scene & edges.near(origin[0], origin[1], spec.camera_range_m), front[1]
+        in_scene, lidar_near, camera_near = edges.near(
+            (x, y, static_radius),
+            (x, y, spec.lidar_range_m),
+            (origin[0], origin[1], spec.camera_range_m),
         )
+        in_scene[near_static.polygons :] = True
+        front = edges.front(np.array([[x, y], origin], np.float32))
+        lidar = edges.rows[:, edges.visible(in_scene & lidar_near, front[0])]
+        seen = edges.visible(in_scene & camera_near, front[1])
+        camera = edges.rows[:, seen]
+        lidar_angles = self.ray_angles + yaw
+        camera_angles = self._camera_angles(yaw)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sweep = _first_hits(
+                x, y, lidar_angles, lidar, spec.lidar_range_m, with_index=False
+            )
+            view = _first_hits(
+                origin[0],
+                origin[1],
+                camera_angles,
+                camera,
+                spec.camera_range_m,
+                edges.static[seen],
+            )
+        hits = self._hit_points(x, y, lidar_angles, sweep[0], sweep[1])
+        bev = self._bev_image(x, y, yaw, hits)
         strips = self._strips(
-            yaw,
-            origin,
-            edges.rows[:, seen],
-            edges.colours[seen],
-            edges.static[seen],
-            signal_states,
+            yaw, origin, camera_angles, camera, edges.colours[seen], view, signal_states
         )
         return bev, strips
 
     def _static_near(self, static: Scene, x: float, y: float, radius: float) -> _Edges:
-        """The polygons of ``static`` within ``radius`` + _STATIC_MARGIN_M of
-        a centre less than _STATIC_MARGIN_M - 1 m from (x, y) in each axis,
-        which holds all that come within ``radius`` of (x, y): what the box
-        test keeps around (x, y) is a subset (the metre absorbs rounding)."""
+        """The polygons of ``static`` within ``radius`` + _MARGIN_M of a
+        centre less than _MARGIN_M - 1 m from (x, y) in each axis, which
+        hold all that come within ``radius`` of (x, y): what the box test
+        keeps around (x, y) is a subset (the metre absorbs rounding)."""
         cache = self._static
         if (
             cache is None
@@ -501,40 +537,49 @@ class SensorRig:
         ):
             cache = _StaticCache(static, static.segments, _Edges.of(static), radius)
             self._static = cache
-        reach = _STATIC_MARGIN_M - 1.0
+        reach = _MARGIN_M - 1.0
         if cache.near is None or abs(x - cache.x) > reach or abs(y - cache.y) > reach:
             cache.x, cache.y = float(x), float(y)
-            cache.near = cache.edges.subset(
-                cache.edges.near(cache.x, cache.y, radius + _STATIC_MARGIN_M)
-            )
+            (near,) = cache.edges.near((cache.x, cache.y, radius + _MARGIN_M))
+            cache.near = cache.edges.subset(near)
         return cache.near
 
     # -- LiDAR -----------------------------------------------------------------
     def lidar(self, x: float, y: float, yaw: float, scene: Scene) -> np.ndarray:
         """Hit points of one sweep, world frame (H, 2)."""
-        edges = _Edges.of(scene)
-        seen = edges.visible(
-            edges.near(x, y, self.spec.lidar_range_m),
-            edges.front(np.array([[x, y]], np.float32))[0],
-        )
-        return self._sweep(x, y, yaw, edges.rows[:, seen])
+        return np.ascontiguousarray(self._sweep(x, y, yaw, scene).T)
 
-    def _sweep(self, x: float, y: float, yaw: float, rows: np.ndarray) -> np.ndarray:
-        """Hit points (H, 2) of one sweep against the edges of table ``rows``."""
+    def _sweep(self, x: float, y: float, yaw: float, scene: Scene) -> np.ndarray:
+        """Hit points of one sweep, (2, H) world x and y."""
         spec = self.spec
+        edges = _Edges.of(scene)
+        (near,) = edges.near((x, y, spec.lidar_range_m))
+        front = edges.front(np.array([[x, y]], np.float32))[0]
+        rows = edges.rows[:, edges.visible(near, front)]
         angles = self.ray_angles + yaw
-        dist, hit, _, _ = _first_hits(
-            x, y, angles, rows, spec.lidar_range_m, with_index=False
-        )
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dist, hit, _, _ = _first_hits(
+                x, y, angles, rows, spec.lidar_range_m, with_index=False
+            )
+        return self._hit_points(x, y, angles, dist, hit)
+
+    def _hit_points(
+        self, x: float, y: float, angles: np.ndarray, dist: np.ndarray, hit: np.ndarray
+    ) -> np.ndarray:
+        """(2, H) world x and y of the returns of rays at ``angles`` that hit
+        at ``dist``, less drop-outs and with range noise (the rig's rng)."""
+        spec = self.spec
         keep = hit & (self.rng.random(len(angles)) > spec.lidar_dropout)
         d = dist[keep] + self.rng.normal(
             0.0, spec.lidar_noise_m, int(np.count_nonzero(keep))
         )
         a = angles[keep]
-        hits = np.empty((len(a), 2))
-        hits[:, 0] = x + d * np.cos(a)
-        hits[:, 1] = y + d * np.sin(a)
-        return hits
+        pts = np.empty((2, len(a)))
+        np.cos(a, out=pts[0])
+        np.sin(a, out=pts[1])
+        pts *= d
+        pts += np.array([[x], [y]])
+        return pts
 
     def _splat(
         self,
@@ -544,25 +589,23 @@ class SensorRig:
         y: float,
         yaw: float,
     ) -> None:
-        """Each sweep's hits per pixel into its channel (one of ``channels``):
-        128 for one hit, 255 for more."""
+        """Each sweep's (2, H) hit points per pixel into its channel (one of
+        ``channels``): 128 for one hit, 255 for more."""
         spec = self.spec
         px = spec.bev_px
         c, s = math.cos(yaw), math.sin(yaw)
-        pts = np.concatenate(sweeps)
-        dx, dy = pts[:, 0] - x, pts[:, 1] - y
-        ex = dx * c + dy * s
-        ey = -dx * s + dy * c
-        row = np.floor(spec.bev_ego_row_px - ex / spec.bev_m_per_px).astype(np.int64)
-        col = np.floor(spec.bev_ego_col_px - ey / spec.bev_m_per_px).astype(np.int64)
-        # negative rows and columns wrap round to huge unsigned ones
-        inside = (row.view(np.uint64) < px) & (col.view(np.uint64) < px)
-        flat = row * px + col
+        d = np.concatenate(sweeps, axis=1) - np.array([[x], [y]])
+        # ego frame: forward dx * c + dy * s, left -dx * s + dy * c
+        terms = d * np.array([[[c], [s]], [[-s], [c]]])
+        ego = terms[:, 0] + terms[:, 1]
+        pixel = np.floor(self._ego_px - ego / spec.bev_m_per_px).astype(np.int64)
+        inside = pixel.view(np.uint64) < px  # negative ones wrap round too
+        flat = pixel[0] * px + pixel[1]
         start = 0
         for k, sweep in enumerate(sweeps):
-            flat[start : start + len(sweep)] += k * px * px
-            start += len(sweep)
-        flat = flat[inside]
+            flat[start : start + sweep.shape[1]] += k * px * px
+            start += sweep.shape[1]
+        flat = flat[inside[0] & inside[1]]
         counts = channels.reshape(-1)
         counts[:] = 0
         counts[flat] = 128
@@ -572,7 +615,7 @@ class SensorRig:
 
     def bev(self, x: float, y: float, yaw: float, scene: Scene) -> np.ndarray:
         """The (3, 128, 128) uint8 BEV histogram for the ego at (x, y, yaw)."""
-        return self._bev_image(x, y, yaw, self.lidar(x, y, yaw, scene))
+        return self._bev_image(x, y, yaw, self._sweep(x, y, yaw, scene))
 
     def _bev_image(
         self, x: float, y: float, yaw: float, hits: np.ndarray
@@ -599,7 +642,7 @@ class SensorRig:
             bx, by = self._ground_box_x, self._ground_box_y
             ix = (((bx * c - by * s) + gx0) / res).astype(np.int32)
             iy = (((bx * s + by * c) + gy0) / res).astype(np.int32)
-            ground = self._ground_flat.take(iy * w + ix, mode="clip")
+            ground = self._ground_flat.take(iy * w + ix, mode="wrap")
             out[:] = 0
             np.multiply(ground, self._ground_box_mask, out=out[self._ground_box])
             return
@@ -611,65 +654,70 @@ class SensorRig:
         flat = np.where(ok, iy * w + ix, 0)
         ground = self._ground_flat.take(flat)
         ground[~ok] = 0
-        out[:] = ground.reshape(out.shape)
+        out[:] = ground
 
     # -- cameras -------------------------------------------------------------------
     def cameras(
         self, x: float, y: float, yaw: float, scene: Scene, signal_states: np.ndarray
     ) -> list[np.ndarray]:
         """Front, left and right strips, each (W, 4) float32."""
+        spec = self.spec
         origin = self._camera_origin(x, y, yaw)
         edges = _Edges.of(scene)
-        seen = edges.visible(
-            edges.near(origin[0], origin[1], self.spec.camera_range_m),
-            edges.front(np.array([origin], np.float32))[0],
-        )
+        (near,) = edges.near((origin[0], origin[1], spec.camera_range_m))
+        seen = edges.visible(near, edges.front(np.array([origin], np.float32))[0])
+        rows = edges.rows[:, seen]
+        angles = self._camera_angles(yaw)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            view = _first_hits(
+                origin[0],
+                origin[1],
+                angles,
+                rows,
+                spec.camera_range_m,
+                edges.static[seen],
+            )
         return self._strips(
-            yaw,
-            origin,
-            edges.rows[:, seen],
-            edges.colours[seen],
-            edges.static[seen],
-            signal_states,
+            yaw, origin, angles, rows, edges.colours[seen], view, signal_states
         )
 
     def _camera_origin(self, x: float, y: float, yaw: float) -> np.ndarray:
         forward = self.spec.camera_forward_m
         return np.array([x + forward * math.cos(yaw), y + forward * math.sin(yaw)])
 
+    def _camera_angles(self, yaw: float) -> np.ndarray:
+        """The rays of the strips, one strip after another."""
+        return (self.cam_angles[None, :] + (yaw + self._mounts)[:, None]).reshape(-1)
+
     def _strips(
         self,
         yaw: float,
         origin: np.ndarray,
+        angles: np.ndarray,
         rows: np.ndarray,
         colours: np.ndarray,
-        static: np.ndarray,
+        view: tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None],
         signal_states: np.ndarray,
     ) -> list[np.ndarray]:
-        """The camera strips from ``origin`` against the edges of table
-        ``rows`` with their ``colours`` and ``static`` flags."""
-        spec = self.spec
-        angles = (self.cam_angles[None, :] + (yaw + self._mounts)[:, None]).reshape(-1)
-        dist, hit, idx, static_depth = _first_hits(
-            origin[0], origin[1], angles, rows, spec.camera_range_m, static
-        )
+        """The camera strips from what the rays at ``angles`` hit (``view``
+        from :func:`_first_hits`) of the edges of table ``rows``."""
+        dist, hit, idx, static_depth = view
         assert idx is not None and static_depth is not None
         pixels = np.empty((len(angles), 4), np.float32)
         if hit.any():
-            i = np.maximum(idx, 0)
-            normal = np.arctan2(rows[_EY][i], rows[_EX][i]) + math.pi / 2
+            edge = rows[_EX : _EY + 1].take(np.maximum(idx, 0), axis=1)
+            normal = np.arctan2(edge[1], edge[0]) + math.pi / 2
             shade = (0.55 + 0.45 * np.abs(np.cos(normal - angles))).astype(np.float32)
             shade[~hit] = 1.0
-            # channel by channel (rays along the inner axis); misses see the sky
+            # misses (index -1) take the sky appended after the edges' colours
             rgb = np.concatenate((colours.T, SKY[:, None]), axis=1).take(idx, axis=1)
-            for channel, value in enumerate(rgb * shade):
-                pixels[:, channel] = value
+            pixels[:, :3] = (rgb * shade).T
         else:
             pixels[:, :3] = SKY
         pixels[:, 3] = dist
         axes = [yaw + float(mount) for mount in self._mounts]
         self._overlay_devices(pixels, origin, axes, static_depth, signal_states)
-        w = spec.camera_px
+        w = self.spec.camera_px
         return [pixels[k * w : (k + 1) * w] for k in range(len(axes))]
 
     @staticmethod
@@ -694,6 +742,18 @@ class SensorRig:
             near = np.repeat(near.reshape(-1, k).any(axis=1), k)
         return scene.select(near)
 
+    def _near_devices(self, x: float, y: float) -> np.ndarray:
+        """Indices of the devices within LAMP_RANGE_M + _MARGIN_M of a centre
+        less than _MARGIN_M - 1 m from (x, y), which hold all the devices
+        within LAMP_RANGE_M of (x, y)."""
+        cx, cy = self._devices_at
+        if not math.hypot(x - cx, y - cy) <= _MARGIN_M - 1.0:
+            self._devices_at = (float(x), float(y))
+            pose = self._device_pose
+            dist = np.hypot(pose[:, 0] - x, pose[:, 1] - y)
+            self._devices_near = np.flatnonzero(dist < LAMP_RANGE_M + _MARGIN_M)
+        return self._devices_near
+
     def _overlay_devices(
         self,
         pixels: np.ndarray,
@@ -705,41 +765,71 @@ class SensorRig:
         """Paints the lamps and stop signs into the strips (one after another
         in ``pixels`` and ``static_depth``) of the cameras looking along
         ``axes``; only buildings and props (``static_depth``) hide them."""
-        if len(self._device_pose) == 0:
+        near = self._near_devices(origin[0], origin[1])
+        if len(near) == 0:
             return
         half = math.radians(self.spec.camera_fov_deg) / 2
         w = self.spec.camera_px
-        rel = self._device_pose[:, :2] - origin
-        dist = np.hypot(rel[:, 0], rel[:, 1])
-        bearing = np.arctan2(rel[:, 1], rel[:, 0])
-        ahead = np.flatnonzero((dist < LAMP_RANGE_M) & (dist > 1.0))
-        if len(ahead) == 0:
-            return
-        facing = (self._device_pose[ahead, 2] - bearing[ahead] + 2 * math.pi) % (
-            2 * math.pi
-        ) - math.pi
-        ahead = ahead[np.abs(facing) <= LAMP_VIEW_RAD]
-        off_axis = (bearing[ahead] - np.array(axes)[:, None] + math.pi) % (
-            2 * math.pi
-        ) - math.pi
-        for cam, k in zip(*np.nonzero(np.abs(off_axis) <= half), strict=True):
-            group = self._device_group[ahead[k]]
+        rel = self._device_pose[near, :2] - origin
+        dists = np.hypot(rel[:, 0], rel[:, 1]).tolist()
+        bearings = np.arctan2(rel[:, 1], rel[:, 0]).tolist()
+        for k, d, bearing in zip(near.tolist(), dists, bearings, strict=True):
+            facing = (self._device_yaws[k] - bearing + 2 * math.pi) % (
+                2 * math.pi
+            ) - math.pi
+            if not (1.0 < d < LAMP_RANGE_M and abs(facing) <= LAMP_VIEW_RAD):
+                continue
+            group = self._device_groups[k]
             if group >= 0:
                 pattern = _LAMP_PATTERN[SignalState(int(signal_states[group]))]
             else:
                 pattern = _STOP_PATTERN
-            d = float(dist[ahead[k]])
-            col = round((half - float(off_axis[cam, k])) / (2 * half) * (w - 1))
             width = max(len(pattern), round(math.atan2(0.8, d) / (2 * half) * w))
-            start = col - width // 2
-            j = np.arange(max(0, -start), min(width, w - start))
-            c = cam * w + start + j
-            shown = d < static_depth[c]
-            c, j = c[shown], j[shown]
-            pixels[c, :3] = pattern[
-                np.minimum(j * len(pattern) // width, len(pattern) - 1)
-            ]
-            pixels[c, 3] = d
+            for cam, axis in enumerate(axes):
+                off_axis = (bearing - axis + math.pi) % (2 * math.pi) - math.pi
+                if abs(off_axis) <= half:
+                    col = round((half - off_axis) / (2 * half) * (w - 1))
+                    self._paint(
+                        pixels,
+                        static_depth,
+                        cam * w,
+                        col - width // 2,
+                        pattern,
+                        width,
+                        d,
+                    )
+
+    def _paint(
+        self,
+        pixels: np.ndarray,
+        static_depth: np.ndarray,
+        strip: int,
+        start: int,
+        pattern: np.ndarray,
+        width: int,
+        d: float,
+    ) -> None:
+        """A device ``width`` columns wide from column ``start`` of the strip
+        that begins at row ``strip`` of ``pixels``, where it is in the strip
+        and nearer than the static scene."""
+        w = self.spec.camera_px
+        j0, j1 = max(0, -start), min(width, w - start)
+        if j0 >= j1:
+            return
+        key = (len(pattern), width)
+        if key not in self._pattern_at:
+            at = np.arange(width) * len(pattern) // width
+            self._pattern_at[key] = np.minimum(at, len(pattern) - 1)
+        colour = pattern[self._pattern_at[key][j0:j1]]
+        cols = slice(strip + start + j0, strip + start + j1)
+        shown = static_depth[cols] > np.float32(d)
+        if shown.all():
+            pixels[cols, :3] = colour
+            pixels[cols, 3] = d
+        else:
+            at = np.flatnonzero(shown) + cols.start
+            pixels[at, :3] = colour[shown]
+            pixels[at, 3] = d
 
     # -- proprioception ------------------------------------------------------------
     def gnss(self, x: float, y: float, yaw: float) -> tuple[float, float, float]:
