@@ -26,8 +26,11 @@ __all__ = [
     "LaneIndex",
     "Road",
     "SignalGroup",
+    "SignalTiming",
     "StopSign",
     "Town",
+    "signal_phases",
+    "signal_timing",
 ]
 
 
@@ -168,6 +171,40 @@ class SignalGroup:
             if phase < edge:
                 return edge - phase
         return self.cycle_s - phase
+
+
+SignalTiming = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""Green start, cycle, green and yellow times of signal groups [s]."""
+
+
+def signal_timing(groups: list[SignalGroup]) -> SignalTiming:
+    """The timings :func:`signal_phases` reads, one entry per group."""
+    start, cycle, green, yellow = (
+        np.array([getattr(g, name) for g in groups], dtype=np.float64)
+        for name in ("green_start_s", "cycle_s", "green_s", "yellow_s")
+    )
+    return start, cycle, green, yellow
+
+
+def signal_phases(t_s: float, timing: SignalTiming) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`SignalGroup.state_at` (as uint8 codes) and
+    :meth:`SignalGroup.time_to_change_s` of every group of ``timing`` at
+    once, with the same arithmetic: the world asks for all of them every
+    tick, the junction rules for one at a time (where plain floats are
+    quicker)."""
+    start, cycle, green, yellow = timing
+    phase = (t_s - start) % cycle
+    amber_end = green + yellow
+    is_green, is_amber = phase < green, phase < amber_end
+    states = np.where(
+        is_green,
+        int(SignalState.GREEN),
+        np.where(is_amber, int(SignalState.YELLOW), int(SignalState.RED)),
+    ).astype(np.uint8)
+    left = np.where(
+        is_green, green - phase, np.where(is_amber, amber_end - phase, cycle - phase)
+    )
+    return states, left
 
 
 @dataclass

@@ -33,7 +33,7 @@ from services.driving.right_of_way import (
     distance_to_stop_line,
     stopped_at_line,
 )
-from services.driving.road import Town
+from services.driving.road import Town, signal_phases, signal_timing
 from services.driving.route import PlannedRoute, plan_route
 from services.sim.scoring import (
     DenseRoute,
@@ -65,11 +65,6 @@ __all__ = [
     "WorldEvent",
 ]
 
-_GREEN, _YELLOW, _RED = (
-    int(SignalState.GREEN),
-    int(SignalState.YELLOW),
-    int(SignalState.RED),
-)
 EGO_COVER_EXCESS_M = 0.1
 """The ego's footprint circles cover its corners, sticking out this much."""
 EGO_CLAIM_MPS = 1.0
@@ -233,12 +228,7 @@ class World:
             self.physics.add_trigger(f"stop-{stop.id}", stop.trigger)
         self._posts = self._post_boxes()
         self._scene_static = self._static_scene()
-        groups = self.town.signal_groups
-        self._signal_timing = tuple(
-            np.array([getattr(g, name) for g in groups], dtype=np.float64)
-            for name in ("green_start_s", "cycle_s", "green_s", "yellow_s")
-        )
-        """Each group's green start, cycle, green and yellow times [s]."""
+        self._signal_timing = signal_timing(self.town.signal_groups)
         self._signals = self._signal_states()
         self._stop_target: int | None = None
         self._stop_centres = np.array(
@@ -459,19 +449,7 @@ class World:
     def _signal_states(self) -> np.ndarray:
         """Lamp state of every group now (forced phases included); also notes
         how long each keeps its state in ``self._signal_left``."""
-        # SignalGroup.state_at and time_to_change_s for every group at once
-        start, cycle, green, yellow = self._signal_timing
-        phase = (self.t - start) % cycle
-        amber_end = green + yellow
-        is_green, is_amber = phase < green, phase < amber_end
-        states = np.where(is_green, _GREEN, np.where(is_amber, _YELLOW, _RED)).astype(
-            np.uint8
-        )
-        left = np.where(
-            is_green,
-            green - phase,
-            np.where(is_amber, amber_end - phase, cycle - phase),
-        )
+        states, left = signal_phases(self.t, self._signal_timing)
         for gid, (state, until) in list(self._forced.items()):
             if self.t < until:
                 states[gid] = int(state)
