@@ -74,10 +74,13 @@ LAMP_VIEW_RAD = math.radians(60.0)
 LAMP_RANGE_M = 60.0
 
 
-_X0, _Y0, _X1, _Y1, _EX, _EY, _LOX, _LOY, _HIX, _HIY, _INNER = range(11)
-"""Rows of an edge table: end points, direction (end - start), bounding box
-and, for polygon edges, the cross product that is positive on the side the
-polygon lies on when it winds counter-clockwise (see :meth:`Scene.facing`)."""
+_X0, _Y0, _X1, _Y1, _EX, _EY, _EX_AGAIN, _HIX, _HIY, _NLOX, _NLOY, _INNER = range(12)
+"""Rows of an edge table: end points, direction (end - start; ex once more
+after ey, so that both orders are slices), bounding box (the maxima and the
+negated minima, so that all its tests are ``>``) and, for polygon edges,
+the cross product that is positive on the side the polygon lies on when it
+winds counter-clockwise (see :meth:`Scene.facing`)."""
+_ROWS = _INNER + 1
 _BOX_X = np.array([1.0, -1.0, -1.0, 1.0])
 _BOX_Y = np.array([1.0, 1.0, -1.0, -1.0])
 """Signs of a box's half length and half width at its corners, counter-
@@ -106,10 +109,28 @@ def _box_corners(
     return corners
 
 
-def _compared(value: float, dtype: np.dtype) -> float:
-    """The number an array of ``dtype`` is compared with in ``array > value``:
-    numpy first rounds a Python number to the array's dtype, not a numpy one."""
-    return float(dtype.type(value)) if type(value) in (int, float) else float(value)
+def _limits(x: float, y: float, radius: float, dtype: np.dtype) -> np.ndarray:
+    """(4,): what an edge's (max x, max y, -min x, -min y) must exceed for
+    it to come within ``radius`` of (x, y) as :meth:`SensorRig.near_scene`
+    tests it (max x > x - radius, ...): numpy compares an array of
+    ``dtype`` with a Python number rounded to ``dtype``, with a numpy float64
+    exactly."""
+    values = (x - radius, y - radius, -(x + radius), -(y + radius))
+    if all(type(v) in (int, float) for v in values):
+        return np.array(values, dtype)
+    if all(type(v) is np.float64 for v in values):
+        return np.array(values)
+    return np.array([_above(v, dtype) for v in values], dtype)
+
+
+def _above(value: float, dtype: np.dtype) -> np.generic:
+    """The number ``t`` of ``dtype`` with ``a > t`` just where ``a > value``
+    for arrays ``a`` of ``dtype``: numpy rounds a Python number to the
+    array's dtype first, but compares with a numpy number exactly."""
+    t = dtype.type(value)
+    if type(value) not in (int, float) and t > value:
+        t = np.nextafter(t, dtype.type(-np.inf))
+    return t
 
 
 @dataclass
@@ -224,24 +245,48 @@ class _Edges:
 
     @staticmethod
     def of(scene: Scene) -> _Edges:
-        rows = np.empty((11, len(scene.segments)), scene.segments.dtype)
+        rows = np.empty((_ROWS, len(scene.segments)), scene.segments.dtype)
         rows[:4] = scene.segments.T
         _Edges._derive(rows, scene.sides)
         return _Edges(rows, scene.colours, scene.static, scene.sides)
 
     @staticmethod
+    def boxes(
+        x: np.ndarray,
+        y: np.ndarray,
+        yaw: np.ndarray,
+        length: np.ndarray,
+        width: np.ndarray,
+        colours: np.ndarray,
+    ) -> _Edges:
+        """The table of ``Scene.oriented_boxes(x, ..., colours, False)``."""
+        n = len(x)
+        rows = np.empty((_ROWS, 4 * n), np.float32)
+        start = rows[_X0 : _Y0 + 1].reshape(2, n, 4)
+        start[:] = _box_corners(x, y, yaw, length, width)
+        rows[_X1 : _Y1 + 1].reshape(2, n, 4)[:] = start[:, :, _NEXT_CORNER]
+        _Edges._derive(rows, 4)
+        colours = np.repeat(np.asarray(colours, np.float32), 4, axis=0)
+        return _Edges(rows, colours, np.zeros(4 * n, bool), 4)
+
+    @staticmethod
     def _derive(rows: np.ndarray, sides: int) -> None:
         """Fills in the rows after the end points."""
         np.subtract(rows[_X1 : _Y1 + 1], rows[_X0 : _Y0 + 1], out=rows[_EX : _EY + 1])
-        np.minimum(rows[_X0 : _Y0 + 1], rows[_X1 : _Y1 + 1], out=rows[_LOX : _LOY + 1])
+        rows[_EX_AGAIN] = rows[_EX]
         np.maximum(rows[_X0 : _Y0 + 1], rows[_X1 : _Y1 + 1], out=rows[_HIX : _HIY + 1])
+        np.minimum(
+            rows[_X0 : _Y0 + 1], rows[_X1 : _Y1 + 1], out=rows[_NLOX : _NLOY + 1]
+        )
+        np.negative(rows[_NLOX : _NLOY + 1], out=rows[_NLOX : _NLOY + 1])
         if sides:
             # each polygon's centre at its edges, summed corner after corner
             # as the x.mean(axis=1) of Scene.facing always did
-            sums = np.add.reduce(rows[_X0 : _Y0 + 1].reshape(2, -1, sides), axis=2)
-            cx, cy = np.repeat(sums / sides, sides, axis=1)
-            r = rows
-            rows[_INNER] = r[_EX] * (cy - r[_Y0]) - r[_EY] * (cx - r[_X0])
+            start = rows[_X0 : _Y0 + 1].reshape(2, -1, sides)
+            centre = np.add.reduce(start, axis=2, keepdims=True) / sides
+            # ex * (cy - y0) - ey * (cx - x0)
+            terms = rows[_EY : _EX_AGAIN + 1].reshape(2, -1, sides) * (centre - start)
+            np.subtract(terms[1], terms[0], out=rows[_INNER].reshape(-1, sides))
         else:
             rows[_INNER] = 0.0
 
@@ -268,15 +313,15 @@ class _Edges:
 
     def near(self, *squares: tuple[float, float, float]) -> np.ndarray:
         """(len(squares), P): for each (x, y, radius) the polygons that
-        :meth:`SensorRig.near_scene` keeps, with its comparisons."""
-        r = self.rows
-        lo = [[_compared(v - rad, r.dtype) for v in (x, y)] for x, y, rad in squares]
-        hi = [[_compared(v + rad, r.dtype) for v in (x, y)] for x, y, rad in squares]
-        edge = (r[_HIX : _HIY + 1] > np.array(lo)[:, :, None]) & (
-            r[_LOX : _LOY + 1] < np.array(hi)[:, :, None]
-        )
-        edge = edge[:, 0] & edge[:, 1]
-        return np.logical_or.reduce(edge.reshape(len(squares), -1, self.k), axis=2)
+        :meth:`SensorRig.near_scene` keeps (hi_x > x - radius, lo_x < x +
+        radius, ... compared as it does)."""
+        box = self.rows[_HIX : _NLOY + 1]
+        near = np.empty((len(squares), self.polygons), bool)
+        for i, (x, y, radius) in enumerate(squares):
+            limits = _limits(x, y, radius, box.dtype)[:, None]
+            edge = np.logical_and.reduce(box > limits, axis=0)
+            np.logical_or.reduce(edge.reshape(-1, self.k), axis=1, out=near[i])
+        return near
 
     def front(self, views: np.ndarray) -> np.ndarray:
         """(V, P, k): the edges :meth:`Scene.facing` keeps for each of the
@@ -284,7 +329,9 @@ class _Edges:
         if not self.sides:
             return np.ones((len(views), self.rows.shape[1], 1), bool)
         r = self.rows
-        view = r[_EX] * (views[:, 1:] - r[_Y0]) - r[_EY] * (views[:, :1] - r[_X0])
+        # ex * (y - y0) - ey * (x - x0)
+        terms = r[_EY : _EX_AGAIN + 1] * (views[:, :, None] - r[_X0 : _Y0 + 1])
+        view = terms[:, 1] - terms[:, 0]
         front = (view * r[_INNER] < 0.0).reshape(len(views), -1, self.k)
         front |= ~np.logical_or.reduce(front, axis=2, keepdims=True)
         return front
@@ -324,35 +371,55 @@ def cast(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """First segment along each ray: distance, index (-1: none) and, when
     ``static`` flags are given, the distance to the first static segment."""
-    rows = np.empty((11, len(seg)), seg.dtype)
+    rows = np.empty((_ROWS, len(seg)), seg.dtype)
     rows[:4] = seg.T
     _Edges._derive(rows, 0)
+    _, directions = _directions(angles)
     with np.errstate(divide="ignore", invalid="ignore"):
         dist, _hit, idx, static_dist = _first_hits(
-            float(origin[0]), float(origin[1]), angles, rows, max_range, static
+            float(origin[0]), float(origin[1]), directions, rows, max_range, static
         )
     assert idx is not None
     return dist, idx, static_dist
 
 
+def _directions(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(2, n) cosines and sines of ``angles``, and the (3, n) float32 cosines,
+    sines and cosines again (the rays' directions in :func:`_first_hits`)."""
+    trig = np.empty((3, len(angles)))
+    np.cos(angles, out=trig[0])
+    np.sin(angles, out=trig[1])
+    trig[2] = trig[0]
+    return trig[:2], trig.astype(np.float32)
+
+
+_COUNTDOWN = [np.arange(s, 0, -1, dtype=np.uint8)[:, None] for s in range(256)]
+"""s, s - 1, ..., 1 down a column, for each s < 256."""
+
+
 def _first_hits(
     ox: float,
     oy: float,
-    angles: np.ndarray,
+    directions: np.ndarray,
     rows: np.ndarray,
     max_range: float,
     static: np.ndarray | None = None,
     with_index: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Rays from (ox, oy) against the edges of table ``rows``: distance to the
-    first hit (``max_range``: none), whether there is one, the edge's index
-    (-1: none; None unless ``with_index``) and, given ``static`` flags, the
-    distance to the first static edge. Call it under
-    ``np.errstate(divide="ignore", invalid="ignore")`` (edges parallel to a
-    ray divide by zero).
+    """Rays from (ox, oy) along the float32 ``directions`` (dx, dy, dx) against the
+    edges of table ``rows``: distance to the first hit (``max_range``:
+    none), whether there is one, the edge's index (-1: none; None unless
+    ``with_index``) and, given ``static`` flags, the distance to the first
+    static edge. Call it under ``np.errstate(divide="ignore",
+    invalid="ignore")`` (edges parallel to a ray divide by zero).
 
-    The arrays are (edges, rays) so that the long axis is the inner one."""
-    n, s = len(angles), rows.shape[1]
+    Per edge and ray, with a = start - origin, e = end - start and d the
+    direction: t = (ax ey - ay ex) / (dx ey - dy ex) along the ray and
+    u = (ax dy - ay dx) / (dx ey - dy ex) along the edge, each product
+    rounded to float32 in this order. The arrays are (edges, rays), so that
+    the long axis is the inner one, and the x and y terms of each cross
+    product are computed together."""
+    n, s = directions.shape[1], rows.shape[1]
     if s == 0:
         full = np.full(n, max_range, np.float32)
         return (
@@ -361,40 +428,40 @@ def _first_hits(
             np.full(n, -1),
             full.copy() if static is not None else None,
         )
-    dx = np.cos(angles).astype(np.float32)
-    dy = np.sin(angles).astype(np.float32)
-    ax = (rows[_X0] - np.float32(ox))[:, None]
-    ay = (rows[_Y0] - np.float32(oy))[:, None]
-    ex, ey = rows[_EX, :, None], rows[_EY, :, None]
-    inv = 1.0 / (ey * dx - ex * dy)
-    t = (ax * ey - ay * ex) * inv
-    u = (ax * dy - ay * dx) * inv
+    a = rows[_X0 : _Y0 + 1] - np.array([[ox], [oy]], np.float32)
+    e = rows[_EY : _EX_AGAIN + 1]  # ey, ex
+    terms = e[:, :, None] * directions[:2, None, :]  # ey dx, ex dy
+    inv = np.subtract(terms[0], terms[1], out=terms[0])
+    np.divide(1.0, inv, out=inv)
+    terms = a * e  # ax ey, ay ex
+    t = (terms[0] - terms[1])[:, None] * inv
+    terms = a[:, :, None] * directions[1:, None, :]  # ax dy, ay dx
+    u = np.subtract(terms[0], terms[1], out=terms[0])
+    u *= inv
     # hits beyond max_range are left in: a nearest one there means no hit
     ok = (u >= 0.0) & (u <= 1.0) & (t > 0.05)
     best = np.minimum.reduce(t, axis=0, where=ok, initial=np.inf)
     hit = best < max_range
-    dist = np.where(hit, best, max_range).astype(np.float32)
+    dist = np.where(hit, best, max_range).astype(np.float32, copy=False)
     idx = None
-    if with_index and s < 256:
+    if with_index and s < len(_COUNTDOWN):
         # the first edge at the nearest distance (what argmin finds), as
         # the largest of the countdown s, s - 1, ... over those edges
-        countdown = np.arange(s, 0, -1, dtype=np.uint8)[:, None]
         nearest = (t == best) & ok
-        last = np.maximum.reduce(nearest.view(np.uint8) * countdown, axis=0)
-        idx = np.where(hit, s - last.astype(np.intp), -1)
+        last = np.maximum.reduce(nearest.view(np.uint8) * _COUNTDOWN[s], axis=0)
+        idx = np.where(hit, np.subtract(s, last, dtype=np.intp), -1)
     elif with_index:
         idx = np.where(hit, np.where(ok, t, np.inf).argmin(axis=0), -1)
     static_dist = None
     if static is not None:
-        if static.any():
-            first = np.minimum.reduce(
-                t[static], axis=0, where=ok[static], initial=np.inf
-            )
-            static_dist = np.where(first < max_range, first, max_range).astype(
-                np.float32
-            )
+        m = np.count_nonzero(static)
+        if static[:m].all():  # static edges first (as in a world's scene)
+            t, ok = t[:m], ok[:m]
         else:
-            static_dist = np.full(n, max_range, np.float32)
+            t, ok = t[static], ok[static]
+        first = np.minimum.reduce(t, axis=0, where=ok, initial=np.inf)
+        static_dist = np.where(first < max_range, first, max_range)
+        static_dist = static_dist.astype(np.float32, copy=False)
     return dist, hit, idx, static_dist
 
 
@@ -467,30 +534,31 @@ class SensorRig:
         yaw: float,
         static: Scene,
         static_radius: float,
-        dynamic: Scene,
+        boxes: dict[str, np.ndarray],
         signal_states: np.ndarray,
     ) -> tuple[np.ndarray, list[np.ndarray]]:
         """The BEV (:meth:`bev`) and camera strips (:meth:`cameras`) in the
         scene ``Scene.join(near_scene(static, x, y, static_radius),
-        dynamic)``.
+        Scene.oriented_boxes(**boxes, static=False))``: ``boxes`` holds the
+        x, y, yaw, length, width and colours of the moving actors.
 
         The same readings as building that scene and calling both, but the
         static scene's edge table is kept from call to call (``static`` is
         taken as unchanging while it is the same object) and is narrowed
         down to the ego's surroundings only every few metres.
         """
-        if (
-            static.sides != dynamic.sides
-            or static.segments.dtype != dynamic.segments.dtype
-        ):
-            scene = Scene.join(self.near_scene(static, x, y, static_radius), dynamic)
+        if static.sides != 4 or static.segments.dtype != np.float32:
+            scene = Scene.join(
+                self.near_scene(static, x, y, static_radius),
+                Scene.oriented_boxes(**boxes, static=False),
+            )
             return (
                 self.bev(x, y, yaw, scene),
                 self.cameras(x, y, yaw, scene, signal_states),
             )
         spec = self.spec
         near_static = self._static_near(static, x, y, static_radius)
-        edges = _Edges.join(near_static, _Edges.of(dynamic))
+        edges = _Edges.join(near_static, _Edges.boxes(**boxes))
         origin = self._camera_origin(x, y, yaw)
         in_scene, lidar_near, camera_near = edges.near(
             (x, y, static_radius),
@@ -502,21 +570,24 @@ class SensorRig:
         lidar = edges.rows[:, edges.visible(in_scene & lidar_near, front[0])]
         seen = edges.visible(in_scene & camera_near, front[1])
         camera = edges.rows[:, seen]
-        lidar_angles = self.ray_angles + yaw
         camera_angles = self._camera_angles(yaw)
+        n = len(self.ray_angles)
+        trig, directions = _directions(
+            np.concatenate((self.ray_angles + yaw, camera_angles))
+        )
         with np.errstate(divide="ignore", invalid="ignore"):
             sweep = _first_hits(
-                x, y, lidar_angles, lidar, spec.lidar_range_m, with_index=False
+                x, y, directions[:, :n], lidar, spec.lidar_range_m, with_index=False
             )
             view = _first_hits(
                 origin[0],
                 origin[1],
-                camera_angles,
+                directions[:, n:],
                 camera,
                 spec.camera_range_m,
                 edges.static[seen],
             )
-        hits = self._hit_points(x, y, lidar_angles, sweep[0], sweep[1])
+        hits = self._hit_points(x, y, trig[:, :n], sweep[0], sweep[1])
         bev = self._bev_image(x, y, yaw, hits)
         strips = self._strips(
             yaw, origin, camera_angles, camera, edges.colours[seen], view, signal_states
@@ -556,27 +627,26 @@ class SensorRig:
         (near,) = edges.near((x, y, spec.lidar_range_m))
         front = edges.front(np.array([[x, y]], np.float32))[0]
         rows = edges.rows[:, edges.visible(near, front)]
-        angles = self.ray_angles + yaw
+        trig, directions = _directions(self.ray_angles + yaw)
         with np.errstate(divide="ignore", invalid="ignore"):
             dist, hit, _, _ = _first_hits(
-                x, y, angles, rows, spec.lidar_range_m, with_index=False
+                x, y, directions, rows, spec.lidar_range_m, with_index=False
             )
-        return self._hit_points(x, y, angles, dist, hit)
+        return self._hit_points(x, y, trig, dist, hit)
 
     def _hit_points(
-        self, x: float, y: float, angles: np.ndarray, dist: np.ndarray, hit: np.ndarray
+        self, x: float, y: float, trig: np.ndarray, dist: np.ndarray, hit: np.ndarray
     ) -> np.ndarray:
-        """(2, H) world x and y of the returns of rays at ``angles`` that hit
-        at ``dist``, less drop-outs and with range noise (the rig's rng)."""
+        """(2, H) world x and y of the returns of the rays (cosines and sines
+        ``trig``) that hit at ``dist``, less drop-outs and with range noise
+        (the rig's rng)."""
         spec = self.spec
-        keep = hit & (self.rng.random(len(angles)) > spec.lidar_dropout)
+        keep = hit & (self.rng.random(len(hit)) > spec.lidar_dropout)
         d = dist[keep] + self.rng.normal(
             0.0, spec.lidar_noise_m, int(np.count_nonzero(keep))
         )
-        a = angles[keep]
-        pts = np.empty((2, len(a)))
-        np.cos(a, out=pts[0])
-        np.sin(a, out=pts[1])
+        # cos(angle) of the rays kept is their entry of cos(angles)
+        pts = trig[:, keep]
         pts *= d
         pts += np.array([[x], [y]])
         return pts
@@ -605,7 +675,7 @@ class SensorRig:
         for k, sweep in enumerate(sweeps):
             flat[start : start + sweep.shape[1]] += k * px * px
             start += sweep.shape[1]
-        flat = flat[inside[0] & inside[1]]
+        flat = flat[np.logical_and.reduce(inside, axis=0)]
         counts = channels.reshape(-1)
         counts[:] = 0
         counts[flat] = 128
@@ -668,11 +738,12 @@ class SensorRig:
         seen = edges.visible(near, edges.front(np.array([origin], np.float32))[0])
         rows = edges.rows[:, seen]
         angles = self._camera_angles(yaw)
+        _, directions = _directions(angles)
         with np.errstate(divide="ignore", invalid="ignore"):
             view = _first_hits(
                 origin[0],
                 origin[1],
-                angles,
+                directions,
                 rows,
                 spec.camera_range_m,
                 edges.static[seen],

@@ -881,20 +881,14 @@ class World:
         e = self.ego
         spec = self.config.sensors
         radius = max(spec.lidar_range_m, spec.camera_range_m + spec.camera_forward_m)
-        near = np.hypot(actors["x"] - e.x, actors["y"] - e.y) < radius + 10.0
-        local = {
-            k: actors[k][near]
-            for k in ("ids", "kinds", "x", "y", "yaw", "length", "width")
-        }
-        local["colours"] = self._actor_colours(actors)[near]
+        # the boxes of dynamic_scene, of the actors near enough to be seen
+        keep = np.hypot(actors["x"] - e.x, actors["y"] - e.y) < radius + 10.0
+        keep &= actors["ids"] != EGO_ID
+        keep &= actors["kinds"] != int(ActorKind.STATIC)
+        boxes = {k: actors[k][keep] for k in ("x", "y", "yaw", "length", "width")}
+        boxes["colours"] = self._actor_colours(actors)[keep]
         bev, cams = self.sensors.sense(
-            e.x,
-            e.y,
-            e.yaw,
-            self._scene_static,
-            radius,
-            self.dynamic_scene(local),
-            self._signals,
+            e.x, e.y, e.yaw, self._scene_static, radius, boxes, self._signals
         )
         return SensorReading(
             bev=bev,
