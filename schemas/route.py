@@ -90,6 +90,13 @@ class TrafficSpec(Message):
     vehicles: int = Field(default=30, ge=0, le=200, description="NPC vehicles")
     pedestrians: int = Field(default=10, ge=0, le=100, description="pedestrians")
     parked: int = Field(default=0, ge=0, le=200, description="parked cars at kerbs")
+    props: int = Field(
+        default=0,
+        ge=0,
+        le=200,
+        description="props on the kerbs beside the lanes (warning triangles, "
+        "cones, barriers): static objects that block no lane",
+    )
 
 
 class RouteSpec(Message):

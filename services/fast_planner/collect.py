@@ -138,6 +138,13 @@ class CollectConfig(ServiceConfig):
         default_factory=lambda: [f"town0{i}" for i in range(1, 8)] + ["procedural"]
     )
     exclude: list[ScenarioType] = Field(default_factory=lambda: list(EDGE_CASES))
+    props: tuple[int, int] = Field(
+        default=(5, 25),
+        description="range of props on the kerbs per route (warning triangles, "
+        "cones, barriers): the edge cases' props are left out with them, and a "
+        "network that never saw a static object takes a warning triangle for a "
+        "pedestrian",
+    )
     val_every: int = Field(
         default=8,
         ge=2,
@@ -410,7 +417,7 @@ def collect(
     out: Path, cfg: CollectConfig, progress: Progress | None = None
 ) -> Manifest:
     """Collect until the dataset holds ``cfg.frames`` frames (resuming)."""
-    from services.sim.route_tool import random_route
+    from services.sim.route_tool import RandomRouteSettings, random_route
 
     manifest = _open_manifest(out, cfg)
     removed = _remove_leftovers(out, manifest)
@@ -427,7 +434,12 @@ def collect(
             index += 1
             continue
         spec = random_route(
-            cfg.seed, index, towns=cfg.towns, exclude_types=cfg.exclude, prefix="col"
+            cfg.seed,
+            index,
+            towns=cfg.towns,
+            exclude_types=cfg.exclude,
+            settings=RandomRouteSettings(props=cfg.props),
+            prefix="col",
         )
         world_seed = _world_seed(cfg.seed, index)
         split = split_of(spec, index, cfg.val_every)

@@ -54,6 +54,8 @@ METRIC_LINES = (
     ("fde_2s_m", "waypoint FDE at 2 s [m]"),
     ("object_recall_20m", "object recall within 20 m"),
     ("object_precision_20m", "object precision within 20 m"),
+    ("object_class_accuracy_20m", "class accuracy of matched objects"),
+    ("static_class_accuracy_20m", "props (static objects) classed static"),
     ("red_light_recall", "red-light recall"),
     ("red_light_precision", "red-light precision"),
     ("red_light_recall_at_p90", "red-light recall at precision >= 0.9"),

@@ -16,8 +16,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 
+from schemas.common import ActorKind
+from schemas.planner import OBJECT_COLUMNS
 from services.fast_planner.config import ModelConfig, TrainConfig
 from services.fast_planner.dataset import Frames
+from services.fast_planner.labels import OBJECT_LABEL_COLUMNS
 from services.fast_planner.model import (
     OBJECT_MAP_CHANNELS,
     SIGNAL_CLASSES,
@@ -41,6 +44,8 @@ __all__ = [
 HEAT_SIGMA_CELLS = 0.7
 MATCH_RADIUS_M = 1.5
 METRIC_RANGE_M = 20.0
+_TRUTH_KIND = OBJECT_LABEL_COLUMNS.index("kind")
+_DETECTED_KIND = OBJECT_COLUMNS.index("kind")
 REG_COLUMNS = 8
 """Regression targets: offset row/col, log length/width, sin/cos yaw, vx/vy."""
 
@@ -271,12 +276,14 @@ def losses(
 
 def _match(
     pred: np.ndarray, truth: np.ndarray, radius: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy one-to-one matching by distance: matched flags of each side."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Greedy one-to-one matching by distance: matched flags of each side,
+    and each truth's detection (-1: none)."""
     mp = np.zeros(len(pred), bool)
     mt = np.zeros(len(truth), bool)
+    partner = np.full(len(truth), -1)
     if len(pred) == 0 or len(truth) == 0:
-        return mp, mt
+        return mp, mt, partner
     d = np.hypot(
         pred[:, None, 0] - truth[None, :, 0], pred[:, None, 1] - truth[None, :, 1]
     )
@@ -285,7 +292,8 @@ def _match(
     for i, j in pairs[order]:
         if not mp[i] and not mt[j]:
             mp[i] = mt[j] = True
-    return mp, mt
+            partner[j] = i
+    return mp, mt, partner
 
 
 def _pr(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -311,6 +319,10 @@ def open_loop_metrics(
     Objects: a labelled object within ``METRIC_RANGE_M`` is recalled when a
     detection is matched to it (one-to-one, nearest first, within
     ``MATCH_RADIUS_M``); a detection within range is precise when matched.
+    Of the matched pairs, ``object_class_accuracy_20m`` is the share whose
+    class agrees, ``static_class_accuracy_20m`` that share among static
+    objects (props, which a network without them in its data takes for
+    walkers: ``static_as_walker_20m`` counts those).
     Flags use a 0.5 probability threshold; ``red_light_recall_at_p90`` is
     the best recall of any threshold with precision >= 0.9.
     """
@@ -323,17 +335,43 @@ def open_loop_metrics(
         "fde_2s_m": float(err[:, k2].mean()),
     }
     tp_t = n_t = tp_p = n_p = 0
+    kinds = len(ActorKind) + 1
+    confusion = np.zeros((kinds, kinds), np.int64)  # [truth kind, detected kind]
     for pred, truth in zip(objects, objects_true, strict=True):
-        mp, mt = _match(pred[:, :2], truth[:, :2], MATCH_RADIUS_M)
+        mp, mt, partner = _match(pred[:, :2], truth[:, :2], MATCH_RADIUS_M)
         in_t = np.hypot(truth[:, 0], truth[:, 1]) <= METRIC_RANGE_M
         in_p = np.hypot(pred[:, 0], pred[:, 1]) <= METRIC_RANGE_M
         tp_t += int((mt & in_t).sum())
         n_t += int(in_t.sum())
         tp_p += int((mp & in_p).sum())
         n_p += int(in_p.sum())
+        both = np.flatnonzero(mt & in_t)
+        np.add.at(
+            confusion,
+            (
+                truth[both, _TRUTH_KIND].astype(int),
+                pred[partner[both], _DETECTED_KIND].astype(int),
+            ),
+            1,
+        )
     out["object_recall_20m"] = tp_t / max(n_t, 1)
     out["object_precision_20m"] = tp_p / max(n_p, 1)
     out["objects_labelled_20m"] = float(n_t)
+    matched = int(confusion.sum())
+    out["object_class_accuracy_20m"] = (
+        float(np.trace(confusion)) / matched if matched else 1.0
+    )
+    static = int(ActorKind.STATIC)
+    out["static_recalled_20m"] = float(confusion[static].sum())
+    out["static_class_accuracy_20m"] = (
+        float(confusion[static, static]) / max(float(confusion[static].sum()), 1.0)
+        if confusion[static].any()
+        else 1.0
+    )
+    out["static_as_walker_20m"] = float(
+        confusion[static, int(ActorKind.PEDESTRIAN)]
+        + confusion[static, int(ActorKind.BICYCLE)]
+    )
     for k, name in enumerate(("red_light", "stop_sign", "junction")):
         truth = flags_true[:, k] > 0.5
         p, r = _pr(probs[:, k] > 0.5, truth)

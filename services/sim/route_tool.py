@@ -12,8 +12,10 @@ ablation). Run it again after changing a town and review the diff.
 writes N random routes (:func:`random_routes`): procedural towns of any
 seed and the named towns, 20-70 vehicles, 0-30 pedestrians, parked cars
 and 1-3 scenarios of mixed types per route, each placed where its
-geometry allows. The same seed gives the same file; data collection
-draws its routes from the same function.
+geometry allows (``--props LO,HI`` adds props on the kerbs; none by
+default, so that a set's routes stay what they were). The same seed
+gives the same file; data collection draws its routes from the same
+function.
 """
 
 from __future__ import annotations
@@ -299,6 +301,10 @@ class RandomRouteSettings:
     pedestrians: tuple[int, int] = (0, 30)
     parked: tuple[int, int] = (5, 40)
     """Parked cars at kerbs (capped by the town's parking spots)."""
+    props: tuple[int, int] = (0, 0)
+    """Props on the kerbs (warning triangles, cones, barriers beside the lanes).
+    Drawn from a generator of their own, so that sets without props stay the
+    routes they always were."""
     scenarios: tuple[int, int] = (1, 3)
     procedural_share: float = 0.5
     """Share of routes in procedural towns when both kinds are allowed."""
@@ -355,7 +361,15 @@ def _random_route(
     best = _search(town, rng, settings.length_m, 200, spec_of, place, want)
     if best is None or best[0] < settings.scenarios[0]:
         return None
-    return best[1]
+    route = best[1]
+    lo, hi = settings.props
+    if hi > 0:
+        own = np.random.default_rng([int(rng.integers(0, 2**31)), 11])
+        props = int(own.integers(lo, hi + 1))
+        route = route.model_copy(
+            update={"traffic": route.traffic.model_copy(update={"props": props})}
+        )
+    return route
 
 
 def random_route(
@@ -615,6 +629,7 @@ def _random_main(argv: list[str]) -> int:
         ("vehicles", "NPC vehicles"),
         ("pedestrians", "pedestrians"),
         ("scenarios", "scenarios"),
+        ("props", "props on the kerbs"),
     ):
         parser.add_argument(
             f"--{name}",
@@ -632,6 +647,7 @@ def _random_main(argv: list[str]) -> int:
             vehicles=args.vehicles,
             pedestrians=args.pedestrians,
             scenarios=args.scenarios,
+            props=args.props,
         )
         routes = random_routes(
             args.count,

@@ -80,6 +80,23 @@ WRONG_WAY_RAD = math.radians(120.0)
 
 
 @dataclass(frozen=True)
+class _KerbProp:
+    label: str
+    length_m: tuple[float, float]
+    width_m: float
+    colour: tuple[float, float, float]
+    along_road: bool
+
+
+# the sizes and colours of the scenarios' props (scenarios.py)
+_KERB_PROPS = (
+    _KerbProp("static.triangle", (0.5, 0.5), 0.5, (1.0, 0.3, 0.0), True),
+    _KerbProp("static.cone", (0.45, 0.45), 0.45, (1.0, 0.45, 0.0), False),
+    _KerbProp("static.barrier", (1.5, 2.8), 0.4, (1.0, 0.55, 0.0), True),
+)
+
+
+@dataclass(frozen=True)
 class WorldConfig:
     """World settings (the sim service's config embeds these)."""
 
@@ -399,6 +416,8 @@ class World:
                     length=float(rng.uniform(4.2, 4.9)),
                 )
                 self.traffic.lane[slot] = -1
+        if traffic.props:
+            self._kerb_props(traffic.props, rng)
         ego_xy = np.array([self.ego.x, self.ego.y])
         for _ in range(traffic.vehicles):
             spot = self.traffic.spawn_point(self._all_xy(), ego_xy, 30.0)
@@ -415,6 +434,54 @@ class World:
         for _ in range(traffic.pedestrians):
             if self.peds.add_background(self._new_id()) is None:
                 break
+
+    def _kerb_props(self, count: int, rng: np.random.Generator) -> None:
+        """Up to ``count`` props on the kerbs: just outside the right edge of
+        outer lanes, clear of every lane, building and placed actor.
+
+        They block nobody (no lane holds them); they are there to be seen,
+        so that the props of a scenario are not the first static objects a
+        learned planner meets.
+        """
+        town = self.town
+        outer = [
+            lane
+            for lane in town.driving_lanes()
+            if not lane.is_connector and lane.right_id < 0 and lane.length > 20.0
+        ]
+        if not outer:
+            return
+        weights = np.array([lane.length for lane in outer])
+        weights /= weights.sum()
+        start = np.array([self.ego.x, self.ego.y])
+        for _ in range(4 * count):
+            if count == 0:
+                break
+            lane = outer[int(rng.choice(len(outer), p=weights))]
+            s = float(rng.uniform(8.0, lane.length - 8.0))
+            kind = _KERB_PROPS[int(rng.integers(len(_KERB_PROPS)))]
+            length = float(rng.uniform(*kind.length_m))
+            h = lane.heading_at(s)
+            out = lane.width_m / 2 + kind.width_m / 2 + float(rng.uniform(0.15, 0.9))
+            c = lane.position(s) + out * np.array([math.sin(h), -math.cos(h)])
+            x, y = float(c[0]), float(c[1])
+            reach = max(length, kind.width_m) / 2
+            placed = self._all_xy()
+            if (
+                math.hypot(x - start[0], y - start[1]) < 10.0
+                or np.min(np.hypot(placed[:, 0] - x, placed[:, 1] - y)) < 4.0
+                or any(
+                    dist < town.lanes[lid].width_m / 2 + reach + 0.1
+                    for lid, _s, _off, dist in town.index.nearby(x, y, 6.0)
+                )
+                or any(
+                    point_in_polygon(np.array([[x, y]]), b)[0] for b in town.buildings
+                )
+            ):
+                continue
+            yaw = h if kind.along_road else float(rng.uniform(-math.pi, math.pi))
+            self.add_prop(x, y, yaw, length, kind.width_m, kind.colour, kind.label)
+            count -= 1
 
     def _next_connector_of_lane(self) -> dict[int, int]:
         """The connector the route takes next from each of its lanes."""

@@ -164,3 +164,22 @@ def test_stop_spells_brake_to_a_standstill_hold_then_release() -> None:
     )
     assert not q.apply(Control(steer=0.0, throttle=0.0, brake=0.4), 0.0, 8.0, 0.05)[1]
     assert not q.apply(go, 0.0, 1.0, 0.05)[1]
+
+
+def test_kerb_props_are_labelled_static_objects(tmp_path: Path) -> None:
+    from schemas.common import ActorKind
+    from services.fast_planner.labels import OBJECT_LABEL_COLUMNS
+
+    route = ROUTE.model_copy(
+        update={"traffic": TrafficSpec(vehicles=0, pedestrians=0, props=60)}
+    )
+    writer = ShardWriter(tmp_path / "shards", "c1", 64)
+    drive_route(route, 3, CollectConfig(max_route_s=15.0), writer)
+    kinds = np.concatenate(
+        [np.load(tmp_path / "shards" / name)["objects"] for name in writer.files]
+    )[:, OBJECT_LABEL_COLUMNS.index("kind")]
+    assert (kinds == int(ActorKind.STATIC)).sum() > 20
+    assert set(np.unique(kinds).astype(int)) <= {
+        int(ActorKind.STATIC),
+        int(ActorKind.VEHICLE),
+    }

@@ -199,3 +199,41 @@ def test_open_loop_metrics_count_what_they_claim() -> None:
     assert m["stop_line_mae_m"] == pytest.approx(2.0)
     assert m["stop_line_presence_acc"] == pytest.approx(0.5)
     assert torch.get_num_threads() == 1
+
+
+def test_class_metrics_count_props_taken_for_walkers() -> None:
+    wp = np.zeros((1, 6, 2), np.float32)
+    # truth: a car, a prop, another prop (x, y, yaw, v, l, w, kind, hits)
+    truth = np.array(
+        [
+            [6.0, 0, 0, 0, 4, 2, 1, 9],
+            [10.0, 1, 0, 0, 0.5, 0.5, 4, 3],
+            [12.0, -3, 0, 0, 0.5, 0.5, 4, 3],
+        ],
+        np.float32,
+    )
+    # detections: the car as a car, one prop as a pedestrian, one as static
+    pred = np.array(
+        [
+            [6.2, 0, 0, 0, 4, 2, 0.9, 1],
+            [10.1, 1, 0, 0, 0.6, 0.6, 0.8, 2],
+            [12.0, -3.2, 0, 0, 0.5, 0.5, 0.7, 4],
+        ],
+        np.float32,
+    )
+    m = open_loop_metrics(
+        wp,
+        wp,
+        0.5,
+        [pred],
+        [truth],
+        np.zeros((1, 3)),
+        np.zeros((1, 3), np.float32),
+        np.array([np.nan]),
+        np.array([np.nan]),
+    )
+    assert m["object_recall_20m"] == pytest.approx(1.0)
+    assert m["object_class_accuracy_20m"] == pytest.approx(2 / 3)
+    assert m["static_class_accuracy_20m"] == pytest.approx(0.5)
+    assert m["static_as_walker_20m"] == 1.0
+    assert m["static_recalled_20m"] == 2.0

@@ -10,7 +10,12 @@ import pytest
 
 from schemas.route import ScenarioType
 from services.driving.route import plan_route
-from services.sim.route_tool import main, random_route, random_routes
+from services.sim.route_tool import (
+    RandomRouteSettings,
+    main,
+    random_route,
+    random_routes,
+)
 from services.sim.routes_file import check_routes, load_routes
 from services.sim.world.towns import NAMED_TOWNS, load_town
 
@@ -89,3 +94,11 @@ def test_cli_narrows_traffic_and_scenario_counts(tmp_path: Path) -> None:
         main([*args, "--vehicles", "70,30"])
     with pytest.raises(SystemExit):
         main([*args, "--scenarios", "two"])
+
+
+def test_props_come_on_top_of_the_same_routes() -> None:
+    plain = random_routes(4, 7)
+    with_props = random_routes(4, 7, settings=RandomRouteSettings(props=(5, 25)))
+    for a, b in zip(plain, with_props, strict=True):
+        assert a.traffic.props == 0 and 5 <= b.traffic.props <= 25
+        assert b.model_copy(update={"traffic": a.traffic}) == a

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from schemas.route import RouteSpec, ScenarioSpec, ScenarioType, TrafficSpec
+from schemas.sim import ActorKind
 from services.driving.kinematics import EGO_WHEELBASE_M, EgoParams, pure_pursuit_steer
 from services.sim.world.world import Control, World
 
@@ -35,6 +36,17 @@ def blind(world: World, speed_mps: float = 6.0, lateral_m: float = 0.0) -> Contr
     if e.v < speed_mps:
         return Control(steer=steer, throttle=0.6)
     return Control(steer=steer, brake=0.1 if e.v > speed_mps + 0.5 else 0.0)
+
+
+def assert_traffic_flows(world: World, seconds: float) -> None:
+    """Background traffic keeps moving without NPC collisions for
+    ``seconds``, the ego parked at its start."""
+    speeds = []
+    for _ in range(round(seconds / world.dt)):
+        world.step(Control(brake=1.0))
+        speeds.append(world.traffic.v[world.traffic.mode == 1].mean())
+    assert world.physics.npc_contacts == 0
+    assert np.mean(speeds) > 2.5
 
 
 def run(world: World, controller, seconds: float) -> list:
@@ -200,13 +212,7 @@ def test_background_traffic_flows_without_collisions(
         path=path,
         traffic=TrafficSpec(vehicles=40, pedestrians=10),
     )
-    world = World(spec, seed=11)
-    speeds = []
-    for _ in range(1200):  # 60 s, the ego parked at its start
-        world.step(Control(brake=1.0))
-        speeds.append(world.traffic.v[world.traffic.mode == 1].mean())
-    assert world.physics.npc_contacts == 0
-    assert np.mean(speeds) > 2.5
+    assert_traffic_flows(World(spec, seed=11), 60.0)
 
 
 def test_control_loss_scenario_perturbs_the_applied_steering() -> None:
@@ -310,3 +316,30 @@ def test_npcs_decide_a_tick_on_the_world_before_the_egos_control() -> None:
     a.step(brake)
     b.step(throttle)
     assert follower_state(a, aid_a)[3] < follower_state(b, aid_b)[3]
+
+
+@pytest.mark.parametrize("town", ["town02", "town06"])
+def test_kerb_props_stand_beside_the_lanes_and_block_nobody(town: str) -> None:
+    spec = RouteSpec(
+        id="props",
+        town=town,
+        path=["a1", "b1", "b2"],
+        traffic=TrafficSpec(vehicles=30, pedestrians=6, props=15),
+    )
+    world = World(spec, seed=4)
+    assert len(world.props) == 15
+    assert {p["label"] for p in world.props} <= {
+        "static.triangle",
+        "static.cone",
+        "static.barrier",
+    }
+    truth = world.truth()
+    assert int(np.sum(truth.kinds == int(ActorKind.STATIC))) == 15
+    assert world.traffic.blocked_lanes == set()
+    for p in world.props:
+        reach = max(p["length"], p["width"]) / 2
+        for lane_id, _s, _off, dist in world.town.index.nearby(p["x"], p["y"], 6.0):
+            assert dist > world.town.lanes[lane_id].width_m / 2 + reach
+    assert_traffic_flows(world, 30.0)
+    # without props asked for, none
+    assert World(spec.model_copy(update={"traffic": NO_TRAFFIC}), seed=4).props == []
