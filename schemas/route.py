@@ -94,8 +94,8 @@ class TrafficSpec(Message):
         default=0,
         ge=0,
         le=200,
-        description="props on the kerbs beside the lanes (warning triangles, "
-        "cones, barriers): static objects that block no lane",
+        description="props beside the route (warning triangles, cones, "
+        "barriers): on the kerbs, and on lanes the route never takes",
     )
 
 

@@ -140,10 +140,10 @@ class CollectConfig(ServiceConfig):
     exclude: list[ScenarioType] = Field(default_factory=lambda: list(EDGE_CASES))
     props: tuple[int, int] = Field(
         default=(5, 25),
-        description="range of props on the kerbs per route (warning triangles, "
-        "cones, barriers): the edge cases' props are left out with them, and a "
-        "network that never saw a static object takes a warning triangle for a "
-        "pedestrian",
+        description="range of props beside each route (warning triangles, cones, "
+        "barriers, on kerbs and on lanes the route never takes): the edge cases' "
+        "props are left out with them, and a network that never saw a static "
+        "object takes a warning triangle for a pedestrian",
     )
     val_every: int = Field(
         default=8,

@@ -64,6 +64,8 @@ METRIC_LINES = (
     ("junction_recall", "junction recall"),
     ("junction_precision", "junction precision"),
     ("stop_line_mae_m", "stop-line distance MAE [m]"),
+    ("setoff_recall", "standing, the expert sets off: the plan too"),
+    ("false_start_rate", "standing, the expert stays: the plan moves"),
 )
 
 

@@ -44,6 +44,11 @@ __all__ = [
 HEAT_SIGMA_CELLS = 0.7
 MATCH_RADIUS_M = 1.5
 METRIC_RANGE_M = 20.0
+STANDING_MPS = 0.3
+"""Below this the car stands; a plan slower than this holds it (the fast
+controller's ``plan_stop_speed_mps``)."""
+SET_OFF_MPS = 0.8
+"""A standing expert whose plan is this fast sets off."""
 _TRUTH_KIND = OBJECT_LABEL_COLUMNS.index("kind")
 _DETECTED_KIND = OBJECT_COLUMNS.index("kind")
 REG_COLUMNS = 8
@@ -296,6 +301,14 @@ def _match(
     return mp, mt, partner
 
 
+def _plan_speed(waypoints: np.ndarray, dt_s: float, steps: int = 2) -> np.ndarray:
+    """Speed each plan asks for: the mean length of its first ``steps``
+    waypoint steps over their time (as the fast controller reads a plan)."""
+    first = waypoints[:, :steps]
+    pts = np.concatenate((np.zeros_like(first[:, :1]), first), axis=1)
+    return np.linalg.norm(np.diff(pts, axis=1), axis=-1).mean(axis=1) / dt_s
+
+
 def _pr(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     tp = float((pred & truth).sum())
     precision = tp / max(float(pred.sum()), 1.0) if pred.any() else 1.0
@@ -313,6 +326,7 @@ def open_loop_metrics(
     flags_true: np.ndarray,
     stop_line: np.ndarray,
     stop_line_true: np.ndarray,
+    speed_mps: np.ndarray | None = None,
 ) -> dict[str, float]:
     """ADE/FDE, object recall/precision within 20 m, flag precision/recall.
 
@@ -325,6 +339,14 @@ def open_loop_metrics(
     walkers: ``static_as_walker_20m`` counts those).
     Flags use a 0.5 probability threshold; ``red_light_recall_at_p90`` is
     the best recall of any threshold with precision >= 0.9.
+
+    With the frames' ``speed_mps``, the standing frames (below
+    ``STANDING_MPS``) count too: of those where the expert sets off (its
+    first two waypoint steps at ``SET_OFF_MPS`` or more), ``setoff_recall``
+    is the share where the plan moves as fast as the fast controller's
+    ``plan_stop_speed_mps`` (0.3 m/s; slower, it holds the car), and of
+    those where the expert keeps standing ``false_start_rate`` the share
+    where the plan moves that fast.
     """
     err = np.linalg.norm(waypoints - waypoints_true, axis=-1)
     k2 = round(2.0 / dt_s) - 1
@@ -385,6 +407,19 @@ def open_loop_metrics(
         if p >= 0.9:
             best = max(best, r)
     out["red_light_recall_at_p90"] = best
+    if speed_mps is not None:
+        standing = speed_mps < STANDING_MPS
+        want = _plan_speed(waypoints_true, dt_s)
+        got = _plan_speed(waypoints, dt_s)
+        sets_off = standing & (want >= SET_OFF_MPS)
+        stays = standing & (want < STANDING_MPS)
+        out["setoff_frames"] = float(sets_off.sum())
+        out["setoff_recall"] = (
+            float((got[sets_off] >= STANDING_MPS).mean()) if sets_off.any() else 1.0
+        )
+        out["false_start_rate"] = (
+            float((got[stays] >= STANDING_MPS).mean()) if stays.any() else 0.0
+        )
     has = np.isfinite(stop_line_true)
     near = np.isfinite(stop_line)
     out["stop_line_presence_acc"] = float((has == near).mean()) if len(has) else 1.0
@@ -453,4 +488,5 @@ def evaluate(
         data.flags[torch.from_numpy(idx)].numpy(),
         p["stop_line"],
         data.stop_line[torch.from_numpy(idx)].numpy(),
+        data.speed[torch.from_numpy(idx)].numpy(),
     )

@@ -12,7 +12,7 @@ ablation). Run it again after changing a town and review the diff.
 writes N random routes (:func:`random_routes`): procedural towns of any
 seed and the named towns, 20-70 vehicles, 0-30 pedestrians, parked cars
 and 1-3 scenarios of mixed types per route, each placed where its
-geometry allows (``--props LO,HI`` adds props on the kerbs; none by
+geometry allows (``--props LO,HI`` adds props beside the route; none by
 default, so that a set's routes stay what they were). The same seed
 gives the same file; data collection draws its routes from the same
 function.
@@ -302,9 +302,9 @@ class RandomRouteSettings:
     parked: tuple[int, int] = (5, 40)
     """Parked cars at kerbs (capped by the town's parking spots)."""
     props: tuple[int, int] = (0, 0)
-    """Props on the kerbs (warning triangles, cones, barriers beside the lanes).
-    Drawn from a generator of their own, so that sets without props stay the
-    routes they always were."""
+    """Props beside the route (warning triangles, cones, barriers, on kerbs and
+    on lanes the route never takes). Drawn from a generator of their own, so
+    that sets without props stay the routes they always were."""
     scenarios: tuple[int, int] = (1, 3)
     procedural_share: float = 0.5
     """Share of routes in procedural towns when both kinds are allowed."""
@@ -629,7 +629,7 @@ def _random_main(argv: list[str]) -> int:
         ("vehicles", "NPC vehicles"),
         ("pedestrians", "pedestrians"),
         ("scenarios", "scenarios"),
-        ("props", "props on the kerbs"),
+        ("props", "props beside the route"),
     ):
         parser.add_argument(
             f"--{name}",

@@ -80,7 +80,7 @@ WRONG_WAY_RAD = math.radians(120.0)
 
 
 @dataclass(frozen=True)
-class _KerbProp:
+class _RoadsideProp:
     label: str
     length_m: tuple[float, float]
     width_m: float
@@ -89,10 +89,10 @@ class _KerbProp:
 
 
 # the sizes and colours of the scenarios' props (scenarios.py)
-_KERB_PROPS = (
-    _KerbProp("static.triangle", (0.5, 0.5), 0.5, (1.0, 0.3, 0.0), True),
-    _KerbProp("static.cone", (0.45, 0.45), 0.45, (1.0, 0.45, 0.0), False),
-    _KerbProp("static.barrier", (1.5, 2.8), 0.4, (1.0, 0.55, 0.0), True),
+_ROADSIDE_PROPS = (
+    _RoadsideProp("static.triangle", (0.5, 0.5), 0.5, (1.0, 0.3, 0.0), True),
+    _RoadsideProp("static.cone", (0.45, 0.45), 0.45, (1.0, 0.45, 0.0), False),
+    _RoadsideProp("static.barrier", (1.5, 2.8), 0.4, (1.0, 0.55, 0.0), True),
 )
 
 
@@ -417,7 +417,7 @@ class World:
                 )
                 self.traffic.lane[slot] = -1
         if traffic.props:
-            self._kerb_props(traffic.props, rng)
+            self._roadside_props(traffic.props, rng)
         ego_xy = np.array([self.ego.x, self.ego.y])
         for _ in range(traffic.vehicles):
             spot = self.traffic.spawn_point(self._all_xy(), ego_xy, 30.0)
@@ -435,53 +435,87 @@ class World:
             if self.peds.add_background(self._new_id()) is None:
                 break
 
-    def _kerb_props(self, count: int, rng: np.random.Generator) -> None:
-        """Up to ``count`` props on the kerbs: just outside the right edge of
-        outer lanes, clear of every lane, building and placed actor.
+    def _roadside_props(self, count: int, rng: np.random.Generator) -> None:
+        """Up to ``count`` props beside the route: two in three on the kerbs
+        (just outside the right edge of outer lanes), the others on the
+        road surface of lanes the route never takes, each clear of
+        buildings and placed actors, and never on the ego's way.
 
-        They block nobody (no lane holds them); they are there to be seen,
-        so that the props of a scenario are not the first static objects a
-        learned planner meets.
+        They are there to be seen, so that the props of a scenario are not
+        the first static objects a learned planner meets, on the kerb or
+        on the road. A prop on a lane closes it to traffic as any static
+        obstacle does (cars route round it, or leave the road behind it).
         """
         town = self.town
-        outer = [
+        route_lanes = set(self.route.lane_ids)
+        lanes = [
             lane
             for lane in town.driving_lanes()
-            if not lane.is_connector and lane.right_id < 0 and lane.length > 20.0
+            if not lane.is_connector and lane.length > 20.0
         ]
-        if not outer:
-            return
-        weights = np.array([lane.length for lane in outer])
-        weights /= weights.sum()
+        outer = [lane for lane in lanes if lane.right_id < 0]
+        # nor the lanes beside the route's in its own direction: it may need them
+        beside = {
+            lane.left_id
+            for lane in lanes
+            if lane.id in route_lanes and lane.left_same_direction
+        } | {
+            lane.right_id
+            for lane in lanes
+            if lane.id in route_lanes and lane.right_same_direction
+        }
+        off_route = [lane for lane in lanes if lane.id not in route_lanes | beside]
         start = np.array([self.ego.x, self.ego.y])
         for _ in range(4 * count):
             if count == 0:
                 break
-            lane = outer[int(rng.choice(len(outer), p=weights))]
+            on_road = bool(off_route) and rng.random() < 1 / 3
+            pool = off_route if on_road else outer
+            if not pool:
+                continue
+            weights = np.array([lane.length for lane in pool])
+            lane = pool[int(rng.choice(len(pool), p=weights / weights.sum()))]
             s = float(rng.uniform(8.0, lane.length - 8.0))
-            kind = _KERB_PROPS[int(rng.integers(len(_KERB_PROPS)))]
+            kind = _ROADSIDE_PROPS[int(rng.integers(len(_ROADSIDE_PROPS)))]
             length = float(rng.uniform(*kind.length_m))
             h = lane.heading_at(s)
-            out = lane.width_m / 2 + kind.width_m / 2 + float(rng.uniform(0.15, 0.9))
+            reach = max(length, kind.width_m) / 2
+            if on_road:
+                room = max(lane.width_m / 2 - reach, 0.0)
+                out = float(rng.uniform(-room, room))
+            else:
+                out = (
+                    lane.width_m / 2 + kind.width_m / 2 + float(rng.uniform(0.15, 0.9))
+                )
             c = lane.position(s) + out * np.array([math.sin(h), -math.cos(h)])
             x, y = float(c[0]), float(c[1])
-            reach = max(length, kind.width_m) / 2
             placed = self._all_xy()
+            # the lanes it stands on (or beside): on the road only its own
+            # lane and others off the route, never a junction's
+            touched = [
+                town.lanes[lid]
+                for lid, _s, _off, dist in town.index.nearby(x, y, 6.0)
+                if dist < town.lanes[lid].width_m / 2 + reach + 0.1
+            ]
             if (
                 math.hypot(x - start[0], y - start[1]) < 10.0
                 or np.min(np.hypot(placed[:, 0] - x, placed[:, 1] - y)) < 4.0
                 or any(
-                    dist < town.lanes[lid].width_m / 2 + reach + 0.1
-                    for lid, _s, _off, dist in town.index.nearby(x, y, 6.0)
+                    point_in_polygon(np.array([[x, y]]), b)[0] for b in town.buildings
                 )
                 or any(
-                    point_in_polygon(np.array([[x, y]]), b)[0] for b in town.buildings
+                    not on_road
+                    or t.is_connector
+                    or t.id in route_lanes
+                    or t.id in beside
+                    for t in touched
                 )
             ):
                 continue
             yaw = h if kind.along_road else float(rng.uniform(-math.pi, math.pi))
             self.add_prop(x, y, yaw, length, kind.width_m, kind.colour, kind.label)
             count -= 1
+        self._update_statics()
 
     def _next_connector_of_lane(self) -> dict[int, int]:
         """The connector the route takes next from each of its lanes."""

@@ -237,3 +237,30 @@ def test_class_metrics_count_props_taken_for_walkers() -> None:
     assert m["static_class_accuracy_20m"] == pytest.approx(0.5)
     assert m["static_as_walker_20m"] == 1.0
     assert m["static_recalled_20m"] == 2.0
+
+
+def test_setoff_metrics_count_plans_that_stand_where_the_expert_goes() -> None:
+    # three standing frames: the expert sets off in two, stays in one
+    truth = np.zeros((4, 6, 2), np.float32)
+    truth[0, :, 0] = truth[1, :, 0] = np.arange(1, 7) * 0.6  # 1.2 m/s
+    pred = np.zeros_like(truth)
+    pred[0, :, 0] = np.arange(1, 7) * 0.3  # goes at 0.6 m/s: moves
+    pred[2, :, 0] = np.arange(1, 7) * 0.25  # the expert stays: a false start
+    pred[3, :, 0] = np.arange(1, 7) * 2.0  # not standing: not counted
+    truth[3] = pred[3]
+    none = [np.zeros((0, 8), np.float32)] * 4
+    m = open_loop_metrics(
+        pred,
+        truth,
+        0.5,
+        none,
+        none,
+        np.zeros((4, 3)),
+        np.zeros((4, 3), np.float32),
+        np.full(4, np.nan),
+        np.full(4, np.nan),
+        np.array([0.0, 0.1, 0.0, 4.0]),
+    )
+    assert m["setoff_frames"] == 2.0
+    assert m["setoff_recall"] == pytest.approx(0.5)
+    assert m["false_start_rate"] == pytest.approx(1.0)

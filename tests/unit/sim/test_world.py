@@ -319,7 +319,7 @@ def test_npcs_decide_a_tick_on_the_world_before_the_egos_control() -> None:
 
 
 @pytest.mark.parametrize("town", ["town02", "town06"])
-def test_kerb_props_stand_beside_the_lanes_and_block_nobody(town: str) -> None:
+def test_roadside_props_stand_off_the_route_and_traffic_goes_round(town: str) -> None:
     spec = RouteSpec(
         id="props",
         town=town,
@@ -335,11 +335,23 @@ def test_kerb_props_stand_beside_the_lanes_and_block_nobody(town: str) -> None:
     }
     truth = world.truth()
     assert int(np.sum(truth.kinds == int(ActorKind.STATIC))) == 15
-    assert world.traffic.blocked_lanes == set()
+    route_lanes = set(world.route.lane_ids)
+    on_kerb = on_road = 0
     for p in world.props:
         reach = max(p["length"], p["width"]) / 2
-        for lane_id, _s, _off, dist in world.town.index.nearby(p["x"], p["y"], 6.0):
-            assert dist > world.town.lanes[lane_id].width_m / 2 + reach
+        touched = [
+            world.town.lanes[lane_id]
+            for lane_id, _s, _off, dist in world.town.index.nearby(p["x"], p["y"], 6.0)
+            if dist < world.town.lanes[lane_id].width_m / 2 + reach
+        ]
+        on_road += bool(touched)
+        on_kerb += not touched
+        # never on the route, nor in a junction
+        assert all(t.id not in route_lanes and not t.is_connector for t in touched)
+    assert on_kerb >= 5 and on_road >= 1
+    assert world.traffic.blocked_lanes and not (
+        world.traffic.blocked_lanes & route_lanes
+    )
     assert_traffic_flows(world, 30.0)
     # without props asked for, none
     assert World(spec.model_copy(update={"traffic": NO_TRAFFIC}), seed=4).props == []
