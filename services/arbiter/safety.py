@@ -71,7 +71,7 @@ from schemas.planner import Plan
 from services.arbiter.config import FastSafetyConfig
 from services.arbiter.occupancy import Detections, EgoPath, Hit, occupancy
 from services.arbiter.tracking import Actuation, LateralTracker, SpeedTracker, actuate
-from services.driving.control import stopping_distance_m
+from services.driving.control import stopping_distance_m, waypoint_speed_mps
 from services.driving.geometry import wrap_angle
 from services.driving.kinematics import (
     EGO_LENGTH_M,
@@ -301,9 +301,7 @@ def plan_speed_mps(plan: Plan, points: int) -> float:
     wp = wp[np.isfinite(wp).all(axis=1)]
     if len(wp) == 0:
         return 0.0
-    pts = np.vstack(([0.0, 0.0], wp[:points]))
-    steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    return float(steps.mean() / plan.waypoint_dt_s)
+    return float(waypoint_speed_mps(wp, plan.waypoint_dt_s, points))
 
 
 # -- the rules ---------------------------------------------------------------------

@@ -14,6 +14,8 @@ import collections
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from services.driving.kinematics import EgoParams
 
 __all__ = [
@@ -25,6 +27,7 @@ __all__ = [
     "can_stop",
     "pedals_for_accel",
     "stopping_distance_m",
+    "waypoint_speed_mps",
 ]
 
 STOP_DECEL_MPS2 = 4.0
@@ -35,6 +38,15 @@ stop before a line (yellow lights, rescinded grants, queue ends) [m/s^2]."""
 def stopping_distance_m(speed_mps: float, decel_mps2: float = STOP_DECEL_MPS2) -> float:
     """Distance needed to stop from ``speed_mps`` at ``decel_mps2``."""
     return speed_mps * speed_mps / (2.0 * decel_mps2)
+
+
+def waypoint_speed_mps(waypoints_m: np.ndarray, dt_s: float, steps: int) -> np.ndarray:
+    """Speed each plan of ``waypoints_m`` (..., K, 2) asks for: the mean
+    length of its first ``steps`` waypoint steps, from the car's own
+    position, over their time (how the fast controller reads a plan)."""
+    first = np.asarray(waypoints_m, dtype=np.float64)[..., :steps, :]
+    pts = np.concatenate((np.zeros_like(first[..., :1, :]), first), axis=-2)
+    return np.linalg.norm(np.diff(pts, axis=-2), axis=-1).mean(axis=-1) / dt_s
 
 
 def can_stop(

@@ -18,6 +18,7 @@ import torch.nn.functional as F  # noqa: N812
 
 from schemas.common import ActorKind
 from schemas.planner import OBJECT_COLUMNS
+from services.driving.control import waypoint_speed_mps
 from services.fast_planner.config import ModelConfig, TrainConfig
 from services.fast_planner.dataset import Frames
 from services.fast_planner.labels import OBJECT_LABEL_COLUMNS
@@ -47,6 +48,9 @@ METRIC_RANGE_M = 20.0
 STANDING_MPS = 0.3
 """Below this the car stands; a plan slower than this holds it (the fast
 controller's ``plan_stop_speed_mps``)."""
+PLAN_SPEED_STEPS = 2
+"""Waypoint steps a plan's speed is read from (the fast controller's
+``plan_speed_points``)."""
 SET_OFF_MPS = 0.8
 """A standing expert whose plan is this fast sets off."""
 _TRUTH_KIND = OBJECT_LABEL_COLUMNS.index("kind")
@@ -301,14 +305,6 @@ def _match(
     return mp, mt, partner
 
 
-def _plan_speed(waypoints: np.ndarray, dt_s: float, steps: int = 2) -> np.ndarray:
-    """Speed each plan asks for: the mean length of its first ``steps``
-    waypoint steps over their time (as the fast controller reads a plan)."""
-    first = waypoints[:, :steps]
-    pts = np.concatenate((np.zeros_like(first[:, :1]), first), axis=1)
-    return np.linalg.norm(np.diff(pts, axis=1), axis=-1).mean(axis=1) / dt_s
-
-
 def _pr(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     tp = float((pred & truth).sum())
     precision = tp / max(float(pred.sum()), 1.0) if pred.any() else 1.0
@@ -409,8 +405,8 @@ def open_loop_metrics(
     out["red_light_recall_at_p90"] = best
     if speed_mps is not None:
         standing = speed_mps < STANDING_MPS
-        want = _plan_speed(waypoints_true, dt_s)
-        got = _plan_speed(waypoints, dt_s)
+        want = waypoint_speed_mps(waypoints_true, dt_s, PLAN_SPEED_STEPS)
+        got = waypoint_speed_mps(waypoints, dt_s, PLAN_SPEED_STEPS)
         sets_off = standing & (want >= SET_OFF_MPS)
         stays = standing & (want < STANDING_MPS)
         out["setoff_frames"] = float(sets_off.sum())

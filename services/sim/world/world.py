@@ -465,16 +465,20 @@ class World:
             if lane.id in route_lanes and lane.right_same_direction
         }
         off_route = [lane for lane in lanes if lane.id not in route_lanes | beside]
+        # lanes are drawn by length
+        by_length = [
+            np.array([lane.length for lane in pool]) for pool in (outer, off_route)
+        ]
+        p_outer, p_off_route = (w / w.sum() if len(w) else w for w in by_length)
         start = np.array([self.ego.x, self.ego.y])
         for _ in range(4 * count):
             if count == 0:
                 break
             on_road = bool(off_route) and rng.random() < 1 / 3
-            pool = off_route if on_road else outer
+            pool, p = (off_route, p_off_route) if on_road else (outer, p_outer)
             if not pool:
                 continue
-            weights = np.array([lane.length for lane in pool])
-            lane = pool[int(rng.choice(len(pool), p=weights / weights.sum()))]
+            lane = pool[int(rng.choice(len(pool), p=p))]
             s = float(rng.uniform(8.0, lane.length - 8.0))
             kind = _ROADSIDE_PROPS[int(rng.integers(len(_ROADSIDE_PROPS)))]
             length = float(rng.uniform(*kind.length_m))
