@@ -28,6 +28,7 @@ from ``sim/admin`` status; both without blocking the loop.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -341,6 +342,18 @@ class ArbiterService:
         except Exception as exc:
             _log.warning("map or status not requested", error=str(exc))
         _log.info("route", route=frame.route_id)
+
+    def settle(self, timeout_s: float) -> None:
+        """Wait (at most ``timeout_s`` each) until this route's map and status
+        queries are answered, so that an in-process driver's next tick sees
+        the map whatever the threads' timing."""
+        route = self.route
+        if route is None:
+            return
+        for pending in (route.map_pending, route.status_pending):
+            if pending is not None:
+                with contextlib.suppress(QueryError):  # the poll logs why
+                    pending.result(timeout_s)
 
     def _poll_route_queries(self, route: _Route) -> None:
         if route.map_pending is not None and route.map_pending.done():

@@ -16,6 +16,14 @@ command; frames whose label horizon overlaps a spell are not saved, so
 every label is the expert's own driving, and the frames right after a
 spell show the expert bringing the car back (flagged ``recovery``).
 
+**Planner spells** (off by default; ``perturb.planner_rate_per_s`` and
+``perturb.planner_turn_rate_per_s``) let a trained planner drive through
+the arbiter's fast path (:mod:`services.fast_planner.learner`), more often
+where the route turns. The frames after such a spell show the expert
+recovering from the states the planner itself reaches, which are the
+states where a fine-tuned planner needs labels (a DAgger round); their
+labels stay the expert's driving, as for every spell.
+
 **Stop spells** brake the car to a standstill where the expert would drive
 on, and hold it there for a moment. The expert then sets off again, so
 the frames after such a spell show a standing car whose plan starts:
@@ -44,11 +52,13 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
+from schemas.common import NavCommand
 from schemas.route import RouteSpec, ScenarioType
 from services.common.cli import add_logging_arguments, add_settings_arguments
 from services.common.config import ServiceConfig, load_config
 from services.common.errors import ConfigError
 from services.common.log import configure_logging, get_logger
+from services.fast_planner.config import DEFAULT_CHECKPOINT
 from services.fast_planner.dataset import (
     DatasetError,
     Manifest,
@@ -117,6 +127,21 @@ class PerturbConfig(ServiceConfig):
     stop_hold_s: tuple[float, float] = Field(
         default=(0.5, 3.0), description="range of the standstill of a stop spell"
     )
+    planner_rate_per_s: float = Field(
+        default=0.0,
+        ge=0.0,
+        description="planner spells started per second anywhere: the trained "
+        "planner (``planner_checkpoint``) drives through the arbiter's fast path",
+    )
+    planner_turn_rate_per_s: float = Field(
+        default=0.0,
+        ge=0.0,
+        description="planner spells started per second while the route's next "
+        "command is a turn (where a planner's plans leave the lane)",
+    )
+    planner_duration_s: tuple[float, float] = Field(
+        default=(1.0, 5.0), description="range of a planner spell's length"
+    )
 
 
 class CollectConfig(ServiceConfig):
@@ -152,6 +177,21 @@ class CollectConfig(ServiceConfig):
         "seed is a multiple of N go to the validation split",
     )
     perturb: PerturbConfig = Field(default_factory=PerturbConfig)
+    planner_checkpoint: Path = Field(
+        default=DEFAULT_CHECKPOINT,
+        description="the planner that drives in planner spells (a DAgger round: "
+        "the checkpoint this data will fine-tune)",
+    )
+
+    @property
+    def planner_spells(self) -> bool:
+        """Whether a planner drives in spells (so it must be loaded)."""
+        p = self.perturb
+        return p.planner_rate_per_s > 0.0 or p.planner_turn_rate_per_s > 0.0
+
+
+TURNS = (NavCommand.LEFT, NavCommand.RIGHT)
+"""Route commands of a turn (where planner spells may be more frequent)."""
 
 
 def split_of(route: RouteSpec, index: int, val_every: int) -> str:
@@ -172,6 +212,8 @@ class _Spell:
     coast: bool
     hold_s: float | None = None
     """A stop spell: brake, then stand this long (``until_t`` set once standing)."""
+    planner: bool = False
+    """A planner spell: the stack's control is executed."""
 
 
 class Perturber:
@@ -182,8 +224,18 @@ class Perturber:
         self.rng = rng
         self.spell: _Spell | None = None
 
-    def apply(self, control, t_s: float, speed_mps: float, dt_s: float):
-        """(the control to execute, whether it is perturbed)."""
+    def apply(
+        self,
+        control,
+        t_s: float,
+        speed_mps: float,
+        dt_s: float,
+        stack_control=None,
+        turning: bool = False,
+    ):
+        """(the control to execute, whether it is perturbed). ``stack_control``
+        is the planner's control this tick (None: no planner spells);
+        ``turning``, whether the route's next command is a turn."""
         from services.sim.world.world import Control
 
         spell = self.spell
@@ -195,10 +247,14 @@ class Perturber:
         elif spell is not None and t_s >= spell.until_t:
             spell = None
         if spell is None:
-            spell = self._start(control, t_s, speed_mps, dt_s)
+            spell = self._start(
+                control, t_s, speed_mps, dt_s, stack_control is not None, turning
+            )
         self.spell = spell
         if spell is None:
             return control, False
+        if spell.planner:
+            return stack_control, True
         if spell.hold_s is not None:  # a stop spell: brake, the expert steers
             return Control(steer=control.steer, throttle=0.0, brake=1.0), True
         steer = float(np.clip(control.steer + spell.steer, -1.0, 1.0))
@@ -208,9 +264,22 @@ class Perturber:
             steer=steer, throttle=control.throttle, brake=control.brake
         ), True
 
-    def _start(self, control, t_s: float, speed_mps: float, dt_s: float):
+    def _start(
+        self,
+        control,
+        t_s: float,
+        speed_mps: float,
+        dt_s: float,
+        planner: bool,
+        turning: bool,
+    ):
         """A new spell, or None."""
         cfg = self.cfg
+        if planner:
+            rate = cfg.planner_turn_rate_per_s if turning else cfg.planner_rate_per_s
+            if self.rng.random() < rate * dt_s:
+                until = t_s + float(self.rng.uniform(*cfg.planner_duration_s))
+                return _Spell(until_t=until, steer=0.0, coast=False, planner=True)
         # only where the expert drives on (not where it brakes anyway)
         if (
             cfg.stop_rate_per_s > 0.0
@@ -244,6 +313,8 @@ class RouteOutcome:
     frames: int
     shards: list[str]
     sim_time_s: float
+    planner_s: float = 0.0
+    """Sim time the planner drove (planner spells)."""
 
 
 def drive_route(
@@ -252,8 +323,12 @@ def drive_route(
     cfg: CollectConfig,
     writer: ShardWriter,
     on_frame=None,
+    stack=None,
 ) -> RouteOutcome:
-    """Drive one route with the expert, writing its frames to ``writer``."""
+    """Drive one route with the expert, writing its frames to ``writer``;
+    ``stack`` (a :class:`~services.fast_planner.learner.StackDriver`) drives
+    in planner spells."""
+    from services.driving import map_codec
     from services.sim import adapters
     from services.sim.expert import Expert
     from services.sim.world.world import World
@@ -269,7 +344,10 @@ def drive_route(
     poses: list[tuple[float, float, float]] = []
     perturbed: list[bool] = []
     last_spell_tick = -(10**9)
+    planner_ticks = 0
     pending: deque[_Pending] = deque()
+    if stack is not None:
+        stack.start_route(map_codec.map_data(world.town))
 
     def release() -> None:
         pose_arr = None
@@ -297,13 +375,24 @@ def drive_route(
         poses.append((ego.x, ego.y, ego.yaw))
         distance = track.locate(ego.x, ego.y)
         wanted = expert.act(truth)
-        control, is_perturbed = perturber.apply(wanted, world.t, ego.v, world.dt)
+        frame = inputs = stack_control = None
+        turning = False
+        if stack is not None:
+            frame = adapters.sensor_frame(world, reading)
+            inputs = planner_inputs(frame)
+            stack_control = adapters.control_of(stack.control(frame))
+            turning = inputs.command in TURNS
+        control, is_perturbed = perturber.apply(
+            wanted, world.t, ego.v, world.dt, stack_control, turning
+        )
         perturbed.append(is_perturbed)
         if is_perturbed:
             last_spell_tick = tick
+            planner_ticks += perturber.spell is not None and perturber.spell.planner
         if tick % cfg.save_every_ticks == 0 and not is_perturbed:
-            frame = adapters.sensor_frame(world, reading)
-            inputs = planner_inputs(frame)
+            if frame is None or inputs is None:
+                frame = adapters.sensor_frame(world, reading)
+                inputs = planner_inputs(frame)
             flags = track.flags(distance, ego.length, ego.v, truth.signal_states)
             hits = bev_hit_points(
                 frame.lidar_bev,
@@ -342,7 +431,8 @@ def drive_route(
         release()
     writer.flush()
     status = world.ended or f"Cut at {cfg.max_route_s:.0f} s"
-    return RouteOutcome(status, writer.frames, list(writer.files), world.t)
+    planner_s = planner_ticks * world.dt
+    return RouteOutcome(status, writer.frames, list(writer.files), world.t, planner_s)
 
 
 def _shipped_routes() -> set[tuple[str, int | None, tuple[str, ...]]]:
@@ -417,13 +507,34 @@ def collect(
     out: Path, cfg: CollectConfig, progress: Progress | None = None
 ) -> Manifest:
     """Collect until the dataset holds ``cfg.frames`` frames (resuming)."""
-    from services.sim.route_tool import RandomRouteSettings, random_route
-
     manifest = _open_manifest(out, cfg)
     removed = _remove_leftovers(out, manifest)
     if removed:
         _log.info("removed leftovers of an interrupted run", files=removed)
     shipped = _shipped_routes()
+    stack = None
+    if cfg.planner_spells and manifest.frames < cfg.frames:
+        from services.fast_planner.learner import StackDriver
+
+        stack = StackDriver(cfg.planner_checkpoint)
+    try:
+        return _collect_routes(out, cfg, manifest, shipped, stack, progress)
+    finally:
+        if stack is not None:
+            stack.close()
+
+
+def _collect_routes(
+    out: Path,
+    cfg: CollectConfig,
+    manifest: Manifest,
+    shipped: set[tuple[str, int | None, tuple[str, ...]]],
+    stack,
+    progress: Progress | None,
+) -> Manifest:
+    """The route loop of :func:`collect`."""
+    from services.sim.route_tool import RandomRouteSettings, random_route
+
     done = {r.index for r in manifest.routes}
     index = 0
     total = manifest.frames
@@ -455,6 +566,7 @@ def collect(
                     cfg,
                     writer,
                     on_frame=None if progress is None else progress.frame,
+                    stack=stack,
                 )
             except Exception as exc:  # a world bug costs one route, not the run
                 _log.exception("route failed", route=spec.id)
@@ -489,6 +601,7 @@ def collect(
             status=entry.status,
             frames=entry.frames,
             sim_s=entry.sim_time_s,
+            planner_s=round(outcome.planner_s, 1),
             wall_s=entry.wall_s,
             total=total,
         )

@@ -125,6 +125,12 @@ class TrainConfig(ServiceConfig):
         description="train on the frames slower than this (standing, setting off) "
         "and as many other frames drawn at random",
     )
+    recovery_focus: bool = Field(
+        default=False,
+        description="train on the frames after a spell (the expert recovering "
+        "from where noise or a planner took the car) and as many others; "
+        "focus options combine: the frames any of them picks",
+    )
     model: ModelConfig = Field(default_factory=ModelConfig)
 
 

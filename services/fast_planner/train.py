@@ -129,41 +129,37 @@ def _load(dirs: list[Path], split: str, cfg: TrainConfig) -> Tensors:
     frames = concat_frames([load_frames(d, split) for d in dirs])
     if split == "train" and cfg.drop_recovery:
         frames = frames.subset(np.flatnonzero(frames.arrays["recovery"] == 0))
-    if split == "train" and cfg.signal_focus:
-        frames = frames.subset(signal_focus_frames(frames.arrays, cfg.seed))
-    if split == "train" and cfg.start_focus_mps is not None:
-        frames = frames.subset(
-            start_focus_frames(frames.arrays, cfg.start_focus_mps, cfg.seed)
-        )
+    if split == "train":
+        picked = focus_frames(frames.arrays, cfg)
+        if picked is not None:
+            frames = frames.subset(picked)
     return Tensors(frames, cfg.model)
 
 
-def signal_focus_frames(arrays: dict[str, np.ndarray], seed: int) -> np.ndarray:
-    """Indices of the frames approaching a signalised stop line, and as many
-    other frames drawn with ``seed`` (all of them when there are fewer), sorted.
+def focus_frames(arrays: dict[str, np.ndarray], cfg: TrainConfig) -> np.ndarray | None:
+    """Indices of the frames a fine-tune trains on, sorted: those any focus
+    option of ``cfg`` picks and as many others drawn with ``cfg.seed`` (all
+    of them when there are fewer); None without a focus option.
 
-    A fine-tune on these sees red, yellow and green approaches about half
-    the time, without forgetting the rest of the driving.
+    The options pick the approaches to a signalised stop line
+    (``signal_focus``: red, yellow and green about half the time), the
+    frames slower than ``start_focus_mps`` (the one hard choice at a
+    standstill, wait or set off) and the frames after a spell
+    (``recovery_focus``: the expert bringing the car back), each weighed as
+    much as all the rest of the driving, which is not forgotten.
     """
-    near = np.isfinite(arrays["stop_line_m"]) & (arrays["signal_state"] > 0)
-    return _focus_and_as_many(near, seed)
-
-
-def start_focus_frames(
-    arrays: dict[str, np.ndarray], below_mps: float, seed: int
-) -> np.ndarray:
-    """Indices of the frames slower than ``below_mps`` (standing, setting
-    off, stopping), and as many other frames drawn with ``seed``, sorted.
-
-    A fine-tune on these weighs the planner's one hard choice at a standstill,
-    wait or set off, as much as all the rest of the driving.
-    """
-    return _focus_and_as_many(arrays["speed_mps"] < below_mps, seed)
-
-
-def _focus_and_as_many(focus_mask: np.ndarray, seed: int) -> np.ndarray:
+    masks = []
+    if cfg.signal_focus:
+        masks.append(np.isfinite(arrays["stop_line_m"]) & (arrays["signal_state"] > 0))
+    if cfg.start_focus_mps is not None:
+        masks.append(arrays["speed_mps"] < cfg.start_focus_mps)
+    if cfg.recovery_focus:
+        masks.append(arrays["recovery"] > 0)
+    if not masks:
+        return None
+    focus_mask = np.logical_or.reduce(masks)
     focus, other = np.flatnonzero(focus_mask), np.flatnonzero(~focus_mask)
-    rng = np.random.default_rng([seed, 7])
+    rng = np.random.default_rng([cfg.seed, 7])
     picked = rng.choice(other, size=min(len(other), len(focus)), replace=False)
     return np.sort(np.concatenate([focus, picked]))
 

@@ -183,3 +183,66 @@ def test_kerb_props_are_labelled_static_objects(tmp_path: Path) -> None:
         int(ActorKind.STATIC),
         int(ActorKind.VEHICLE),
     }
+
+
+def test_planner_spells_execute_the_stack_and_favour_turns() -> None:
+    expert = Control(steer=0.0, throttle=0.5, brake=0.0)
+    stack = Control(steer=-0.4, throttle=0.0, brake=0.2)
+    cfg = PerturbConfig(
+        rate_per_s=0.0, planner_turn_rate_per_s=1000.0, planner_duration_s=(1.0, 1.0)
+    )
+    p = Perturber(cfg, np.random.default_rng(0))
+    # no planner this tick, or no turn ahead: no planner spell
+    assert p.apply(expert, 0.0, 8.0, 0.05, None, True) == (expert, False)
+    assert p.apply(expert, 0.05, 8.0, 0.05, stack, False) == (expert, False)
+    out = [p.apply(expert, 0.1 + 0.05 * k, 8.0, 0.05, stack, k < 3) for k in range(40)]
+    driven = [k for k, (c, flag) in enumerate(out) if flag]
+    assert all(out[k][0] is stack for k in driven)
+    # one spell of 1 s (20 ticks) begun at the turn, then the expert again
+    assert driven == list(range(20))
+    assert out[25] == (expert, False)
+
+
+def test_the_planner_drives_in_spells_and_the_labels_stay_the_experts(
+    tmp_path: Path,
+) -> None:
+    from services.fast_planner.learner import StackDriver
+
+    cfg = CollectConfig(
+        max_route_s=12.0,
+        perturb=PerturbConfig(
+            rate_per_s=0.0, planner_rate_per_s=0.5, planner_duration_s=(1.0, 2.0)
+        ),
+    )
+    stack = StackDriver(cfg.planner_checkpoint)
+    try:
+        runs = []
+        for name in ("a", "b"):
+            writer = ShardWriter(tmp_path / name, "c1", 32)
+            outcome = drive_route(ROUTE, 3, cfg, writer, stack=stack)
+            runs.append(
+                (
+                    outcome,
+                    [np.load(tmp_path / name / f) for f in writer.files],
+                )
+            )
+    finally:
+        stack.close()
+    (first, shards), (second, again) = runs
+    assert first.planner_s > 1.0 and first.frames > 0
+    recovery = np.concatenate([s["recovery"] for s in shards])
+    assert recovery.any(), "frames after a planner spell are flagged"
+    # the same route twice: the same spells, the same frames
+    assert (first.frames, first.planner_s) == (second.frames, second.planner_s)
+    for x, y in zip(shards, again, strict=True):
+        assert np.array_equal(x["tick"], y["tick"])
+        assert np.array_equal(x["waypoints_m"], y["waypoints_m"])
+
+
+def test_an_unusable_planner_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    from services.fast_planner.learner import StackDriver
+
+    bad = tmp_path / "planner.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match=r"planner\.pt"):
+        StackDriver(bad)

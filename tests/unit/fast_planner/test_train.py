@@ -15,9 +15,8 @@ from services.common.errors import ConfigError
 from services.fast_planner.checkpoint import load_checkpoint
 from services.fast_planner.config import ModelConfig, TrainConfig
 from services.fast_planner.train import (
+    focus_frames,
     main,
-    signal_focus_frames,
-    start_focus_frames,
     train,
 )
 from services.fast_planner.training import open_loop_metrics
@@ -78,19 +77,34 @@ def test_the_recovery_ablation_leaves_recovery_frames_out(
 def test_signal_focus_keeps_signal_approaches_and_as_many_others() -> None:
     line = np.array([np.nan, 5.0, 12.0, np.nan, 30.0, np.nan, np.nan, np.nan, 8.0])
     state = np.array([3, 3, 0, 1, 2, 0, 0, 0, 1], np.uint8)
-    idx = signal_focus_frames({"stop_line_m": line, "signal_state": state}, seed=0)
+    arrays = {"stop_line_m": line, "signal_state": state}
+    idx = focus_frames(arrays, TrainConfig(signal_focus=True))
+    assert idx is not None
     near = {1, 4, 8}  # a stop line within range and a signal governing it
     assert near <= set(idx.tolist()) and len(idx) == 6
     assert np.all(np.diff(idx) > 0)
-    again = signal_focus_frames({"stop_line_m": line, "signal_state": state}, seed=0)
+    again = focus_frames(arrays, TrainConfig(signal_focus=True))
     assert np.array_equal(idx, again)
+    assert focus_frames(arrays, TrainConfig()) is None
 
 
 def test_start_focus_keeps_the_slow_frames_and_as_many_others() -> None:
     speed = np.array([0.0, 9.0, 8.0, 0.2, 7.0, 6.0, 1.0, 12.0], np.float32)
-    idx = start_focus_frames({"speed_mps": speed}, 1.5, seed=0)
+    idx = focus_frames({"speed_mps": speed}, TrainConfig(start_focus_mps=1.5))
+    assert idx is not None
     assert {0, 3, 6} <= set(idx.tolist()) and len(idx) == 6
-    assert np.array_equal(idx, start_focus_frames({"speed_mps": speed}, 1.5, seed=0))
+
+
+def test_focus_options_combine_into_one_pick() -> None:
+    speed = np.array([0.0, 9.0, 8.0, 7.0, 7.0, 6.0, 5.0, 12.0, 9.0, 8.0], np.float32)
+    recovery = np.array([0, 1, 1, 0, 0, 0, 0, 0, 0, 0], np.uint8)
+    arrays = {"speed_mps": speed, "recovery": recovery}
+    only = focus_frames(arrays, TrainConfig(recovery_focus=True))
+    assert only is not None and {1, 2} <= set(only.tolist()) and len(only) == 4
+    both = TrainConfig(recovery_focus=True, start_focus_mps=1.0)
+    idx = focus_frames(arrays, both)
+    # the slow frame and the two recovery frames, and three others
+    assert idx is not None and {0, 1, 2} <= set(idx.tolist()) and len(idx) == 6
 
 
 def test_a_fine_tune_starts_from_the_given_weights(
