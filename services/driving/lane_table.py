@@ -13,7 +13,7 @@ import numpy as np
 from schemas.sim import TurnKind
 from services.driving.road import Town
 
-__all__ = ["LaneTable"]
+__all__ = ["LaneTable", "shift_left"]
 
 KEY_SPAN = 1.0e5
 """Spacing of lanes in the packed sort key (longer than any lane) [m]."""
@@ -23,6 +23,14 @@ def _max_curvature(lane) -> float:
     h = np.unwrap(lane.centre.heading)
     ds = np.maximum(np.gradient(lane.centre.s), 1e-3)
     return float(np.abs(np.gradient(h) / ds).max()) if len(h) > 2 else 0.0
+
+
+def shift_left(
+    p: np.ndarray, heading: np.ndarray, offset: np.ndarray | float
+) -> np.ndarray:
+    """Points ``p`` (..., 2) moved ``offset`` to the left of ``heading``."""
+    normal = np.stack((-np.sin(heading), np.cos(heading)), axis=-1)
+    return p + np.asarray(offset)[..., None] * normal
 
 
 class LaneTable:
@@ -70,6 +78,11 @@ class LaneTable:
         d = np.diff(self.points, axis=0)
         seg_heading = np.arctan2(d[:, 1], d[:, 0])
         self.seg_heading = np.append(seg_heading, seg_heading[-1])
+        # per point: the segment it starts, for the lookups of _segment and
+        # pose (the last point of the table starts none)
+        self._last = self.start + self.count - 2
+        self._seg_len = np.append(np.maximum(np.diff(self.s), 1e-9), 1e-9)
+        self._seg_vec = np.vstack((d, np.zeros((1, 2))))
         self.max_curvature = np.array([_max_curvature(lane) for lane in town.lanes])
         """Tightest curvature of each lane's centre line [1/m]."""
 
@@ -79,11 +92,8 @@ class LaneTable:
         # minimum(maximum()) is np.clip without its dispatch cost
         s = np.minimum(np.maximum(s, 0.0), self.length[lane])
         i = self.key.searchsorted(lane * KEY_SPAN + s, side="right") - 1
-        first = self.start[lane]
-        i = np.minimum(np.maximum(i, first), first + self.count[lane] - 2)
-        s_i = self.s[i]
-        seg = np.maximum(self.s[i + 1] - s_i, 1e-9)
-        frac = np.minimum(np.maximum((s - s_i) / seg, 0.0), 1.0)
+        i = np.minimum(np.maximum(i, self.start[lane]), self._last[lane])
+        frac = np.minimum(np.maximum((s - self.s[i]) / self._seg_len[i], 0.0), 1.0)
         return i, frac
 
     def pose(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,9 +101,7 @@ class LaneTable:
         lane = np.asarray(lane, dtype=np.int64)
         s = np.asarray(s, dtype=np.float64)
         i, frac = self._segment(lane, s)
-        a = self.points[i]
-        p = a + frac[..., None] * (self.points[i + 1] - a)
-        return p, self.seg_heading[i]
+        return self.points[i] + frac[..., None] * self._seg_vec[i], self.seg_heading[i]
 
     def along(
         self, lane: np.ndarray, s: np.ndarray, path: np.ndarray, dist: np.ndarray
@@ -105,25 +113,32 @@ class LaneTable:
         """
         lane = np.asarray(lane, dtype=np.int64)
         s = np.asarray(s, dtype=np.float64)
+        n, depth = path.shape
         seq = np.concatenate((lane[:, None], path), axis=1)  # (n, 1+D)
-        valid = seq >= 0
-        lens = np.where(valid, self.length[np.maximum(seq, 0)], 0.0)
+        # the entries of pads (-1) read the last lane's length: unused, as
+        # the end of a lane counts below only where a known lane follows
+        lens = self.length[seq]
         lens[:, 0] -= s
-        lens = np.maximum(lens, 0.0)
-        cum = lens.cumsum(axis=1)  # end of each lane, relative to now
-        last_valid = valid.sum(axis=1) - 1
-        seg = (dist[:, :, None] >= cum[:, None, :]).sum(axis=2)
-        seg = np.minimum(seg, last_valid[:, None])
-        rows = np.arange(len(lane))[:, None]
-        start = np.where(seg > 0, cum[rows, np.maximum(seg - 1, 0)], 0.0)
-        s_on = dist - start + np.where(seg == 0, s[:, None], 0.0)
+        cum = np.maximum(lens, 0.0, out=lens).cumsum(axis=1)  # ends, from now
+        width = -(-(depth + 1) // 8) * 8
+        ends = np.full((n, width), np.inf)
+        ends[:, :depth] = np.where(path >= 0, cum[:, :depth], np.inf)
+        # lanes passed: the ends at or before each distance, counted as the
+        # set bytes of the comparisons read eight at a time as 64-bit words
+        passed = dist[:, :, None] >= ends[:, None, :]
+        words = np.bitwise_count(passed.view(np.uint64))
+        seg = words[..., 0] if width == 8 else words.sum(axis=-1)
+        # s on the lane reached: dist + s on the first, dist - its start after
+        offset = np.empty((n, depth + 1))
+        offset[:, 0] = s
+        np.negative(cum[:, :depth], out=offset[:, 1:])
+        rows = np.arange(n)[:, None]
         on = seq[rows, seg]
-        return on, np.minimum(s_on, self.length[on])
+        return on, np.minimum(dist + offset[rows, seg], self.length[on])
 
     def pose_offset(
         self, lane: np.ndarray, s: np.ndarray, offset: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Like :meth:`pose`, shifted ``offset`` to the left of the centre line."""
         p, h = self.pose(lane, s)
-        normal = np.stack((-np.sin(h), np.cos(h)), axis=-1)
-        return p + np.asarray(offset)[..., None] * normal, h
+        return shift_left(p, h, offset), h
