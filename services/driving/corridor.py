@@ -31,6 +31,7 @@ __all__ = [
     "path_hits",
     "predict_along_lanes",
     "predict_straight",
+    "predicted_footprints",
 ]
 
 SAMPLE_Q_M = np.array(
@@ -280,7 +281,7 @@ def predict_along_lanes(
     h = np.asarray(horizons_s, dtype=np.float64)
     on, s_on = table.along(lane, s, path, speed[:, None] * h[None, :])  # (n, H)
     p, yaw = table.pose(on.reshape(-1), s_on.reshape(-1))
-    return _predicted(
+    return predicted_footprints(
         ids, p[:, 0], p[:, 1], yaw, speed, length, width, h, cover_excess_m
     )
 
@@ -305,12 +306,12 @@ def predict_straight(
     dist = speed[:, None] * h[None, :]
     px = (x[:, None] + np.cos(yaw)[:, None] * dist).reshape(-1)
     py = (y[:, None] + np.sin(yaw)[:, None] * dist).reshape(-1)
-    return _predicted(
+    return predicted_footprints(
         ids, px, py, np.repeat(yaw, len(h)), speed, length, width, h, cover_excess_m
     )
 
 
-def _predicted(
+def predicted_footprints(
     ids: np.ndarray,
     px: np.ndarray,
     py: np.ndarray,
@@ -319,11 +320,14 @@ def _predicted(
     length: np.ndarray,
     width: np.ndarray,
     h: np.ndarray,
-    cover_excess_m: float | None,
+    cover_excess_m: float | None = None,
 ) -> Footprints:
     """Footprints of ``n`` actors at ``len(h)`` horizons each: poses ``px``,
     ``py``, ``pyaw`` row-major (actor, horizon); the per-actor values are
-    repeated alongside."""
+    repeated alongside.
+
+    For callers that found the predicted poses themselves (NPC traffic
+    looks up its own path poses and these in one go)."""
 
     def rep(a: np.ndarray) -> np.ndarray:
         return a.repeat(len(h))
@@ -370,8 +374,9 @@ def near_pairs(
     if len(origin) * len(centres) <= DENSE_PAIRS:
         dx = centres[None, :, 0] - origin[:, None, 0]
         dy = centres[None, :, 1] - origin[:, None, 1]
-        pi, ci = np.nonzero(dx * dx + dy * dy < (reach * reach)[:, None])
-        return pi, ci
+        near = np.flatnonzero(dx * dx + dy * dy < (reach * reach)[:, None])
+        # divmod of the flat indices: what np.nonzero gives, at a fraction of its cost
+        return np.divmod(near, len(centres))
     # a position that is not finite is near nothing
     drivers = np.flatnonzero(np.isfinite(origin).all(axis=1))
     circles = np.flatnonzero(np.isfinite(centres).all(axis=1))

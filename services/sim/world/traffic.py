@@ -31,10 +31,11 @@ import numpy as np
 from schemas.common import EGO_ID, ActorFlag, VehicleMode
 from schemas.sim import ActorKind
 from services.driving.corridor import (
+    PREDICTION_HORIZONS_S,
     SAMPLE_Q_M,
     Footprints,
     path_hits,
-    predict_along_lanes,
+    predicted_footprints,
 )
 from services.driving.geometry import wrap_angle
 from services.driving.kinematics import (
@@ -45,7 +46,7 @@ from services.driving.kinematics import (
     look_ahead_speed,
     pure_pursuit_steer,
 )
-from services.driving.lane_table import LaneTable
+from services.driving.lane_table import LaneTable, shift_left
 from services.driving.right_of_way import (
     Occupancy,
     Occupant,
@@ -69,6 +70,7 @@ _DRIVE = int(VehicleMode.DRIVE)
 _GRANTED = int(ActorFlag.GRANTED)
 _RUNS_RED = int(ActorFlag.RUNS_RED)
 _STATIC = int(ActorFlag.STATIC)
+_HORIZONS_S = np.asarray(PREDICTION_HORIZONS_S, dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -424,11 +426,16 @@ class Traffic:
         """Lane and s at distance ``dist`` (n, K) ahead along each vehicle's path."""
         return self.table.along(self.lane[idx], self.s[idx], self.path[idx], dist)
 
-    def predicted(self, drive: np.ndarray) -> Footprints:
+    def predicted(
+        self, drive: np.ndarray, poses: np.ndarray, headings: np.ndarray
+    ) -> Footprints:
         """Where moving cars in or near a junction will be shortly.
 
-        Elsewhere cars follow each other in lanes, which the present
-        footprints already cover; predictions matter where paths cross.
+        ``poses`` (n, H, 2) and ``headings`` (n, H) are where each driving
+        car ``drive`` (n,) stands along its path after the
+        ``PREDICTION_HORIZONS_S`` at its speed. Elsewhere cars follow each
+        other in lanes, which the present footprints already cover;
+        predictions matter where paths cross.
         """
         lane = self.lane[drive]
         nxt = self.path[drive, 0]
@@ -437,16 +444,20 @@ class Traffic:
             & (nxt >= 0)
             & (self.table.length[lane] - self.s[drive] < 35.0)
         )
-        m = drive[(self.v[drive] > 1.0) & near_junction]
-        return predict_along_lanes(
-            self.table,
+        rows = np.flatnonzero((self.v[drive] > 1.0) & near_junction)
+        m = drive[rows]
+        if len(m) == 0:
+            return Footprints.empty()
+        p = poses[rows].reshape(-1, 2)
+        return predicted_footprints(
             self.aid[m],
-            self.lane[m],
-            self.s[m],
-            self.path[m],
+            p[:, 0],
+            p[:, 1],
+            headings[rows].reshape(-1),
             self.v[m],
             self.length[m],
             self.width[m],
+            _HORIZONS_S,
         )
 
     # -- junction permission -------------------------------------------------
@@ -485,10 +496,22 @@ class Traffic:
             return TrafficDecision(drive, np.zeros(0), np.zeros(0), inputs)
         n = len(drive)
         q = SAMPLE_Q_M
-        lanes_k, s_k = self.along(drive, np.broadcast_to(q, (n, len(q))))
-        pts, heads = self.table.pose(lanes_k, s_k)
+        k = len(q)
+        v = self.v[drive]
+        # every place looked up along the paths at once: the path samples,
+        # the pure-pursuit target, the predicted positions
+        dist = np.empty((n, k + 1 + len(_HORIZONS_S)))
+        dist[:, :k] = q
+        dist[:, k] = self._look_ahead(drive, v)
+        dist[:, k + 1 :] = v[:, None] * _HORIZONS_S
+        lanes_a, s_a = self.along(drive, dist)
+        poses, headings = self.table.pose(lanes_a, s_a)
+        lanes_k, pts, heads = lanes_a[:, :k], poses[:, :k], headings[:, :k]
         half_w = self.width[drive] / 2 + cfg.corridor_margin_m
-        feet = Footprints.join(inputs.feet, self.predicted(drive))
+        feet = Footprints.join(
+            inputs.feet,
+            self.predicted(drive, poses[:, k + 1 :], headings[:, k + 1 :]),
+        )
         hits = path_hits(
             np.column_stack((self.x[drive], self.y[drive])),
             self.yaw[drive],
@@ -515,7 +538,6 @@ class Traffic:
         v0 = np.where(override, np.minimum(v0, self.speed_override[drive]), v0)
         # junction entries: only cars on a lane that ends at a junction they
         # are about to enter
-        v = self.v[drive]
         nxt = self.path[drive, 0]
         approaching = ~self.table.is_connector[self.lane[drive]] & (nxt >= 0)
         approaching &= self.table.is_connector[np.maximum(nxt, 0)]
@@ -560,20 +582,7 @@ class Traffic:
         acc = np.where(forced, self.accel_override[drive], acc)
         self.accel[drive] = acc
         # steering: pure pursuit on the path (plus a lateral offset)
-        base, per_mps, lo, hi = cfg.look_ahead_m
-        kappa = np.maximum(
-            self.table.max_curvature[self.lane[drive]],
-            np.where(
-                self.path[drive, 0] >= 0,
-                self.table.max_curvature[np.maximum(self.path[drive, 0], 0)],
-                0.0,
-            ),
-        )
-        ld = curve_look_ahead(np.clip(base + per_mps * v, lo, hi), kappa)
-        la_lane, la_s = self.along(drive, ld[:, None])
-        target, _ = self.table.pose_offset(
-            la_lane[:, 0], la_s[:, 0], self.lane_offset[drive]
-        )
+        target = shift_left(poses[:, k], headings[:, k], self.lane_offset[drive])
         steer = pure_pursuit_steer(
             self.x[drive],
             self.y[drive],
@@ -583,6 +592,17 @@ class Traffic:
             cfg.max_steer_rad,
         )
         return TrafficDecision(drive, acc, steer, inputs)
+
+    def _look_ahead(self, drive: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Pure-pursuit look-ahead of each driving car (shorter for the
+        tightest curve of its lane and the next)."""
+        base, per_mps, lo, hi = self.cfg.look_ahead_m
+        nxt = self.path[drive, 0]
+        kappa = np.maximum(
+            self.table.max_curvature[self.lane[drive]],
+            np.where(nxt >= 0, self.table.max_curvature[np.maximum(nxt, 0)], 0.0),
+        )
+        return curve_look_ahead(np.clip(base + per_mps * v, lo, hi), kappa)
 
     def advance(self, decision: TrafficDecision) -> None:
         """Move the vehicles of ``decision`` by one tick with its controls."""
