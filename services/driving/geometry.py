@@ -6,6 +6,7 @@ counter-clockwise from +x.
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -30,6 +31,10 @@ Array = np.ndarray
 
 def wrap_angle(angle: float | Array) -> float | Array:
     """Angle(s) wrapped into [-pi, pi)."""
+    if isinstance(angle, float):
+        # one angle: float arithmetic, the same IEEE operations as numpy's
+        # (bit for bit) without the cost of an array
+        return np.float64((angle + math.pi) % (2.0 * math.pi) - math.pi)
     return (np.asarray(angle) + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -190,6 +195,7 @@ class Polyline:
         self.s = cumulative_length(self.points)
         seg = np.diff(self.points, axis=0)
         self._seg_heading = np.arctan2(seg[:, 1], seg[:, 0])
+        self._s_list = self.s.tolist()
         self.heading = headings(self.points)
 
     @property
@@ -209,6 +215,10 @@ class Polyline:
 
     def heading_at(self, s: float | Array) -> float | Array:
         """Heading of the segment containing ``s``."""
+        if isinstance(s, float):
+            # one place (most calls): bisect finds what searchsorted would
+            i = bisect.bisect_right(self._s_list, s) - 1
+            return self._seg_heading[min(max(i, 0), len(self._seg_heading) - 1)]
         idx = np.clip(
             np.searchsorted(self.s, s, side="right") - 1, 0, len(self._seg_heading) - 1
         )
