@@ -440,9 +440,12 @@ def path_hits(
     else:
         reach = np.full(n, look)
     pi, ci = near_pairs(origin, feet.centres, reach)
-    rel = feet.centres[ci] - origin[pi]
-    dist2 = rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]
-    fwd = rel[:, 0] * np.cos(heading)[pi] + rel[:, 1] * np.sin(heading)[pi]
+    # x and y apart, gathered with take (fancy indexing of rows costs far more)
+    cx, cy = feet.centres[:, 0], feet.centres[:, 1]
+    rx = cx.take(ci) - origin[:, 0].take(pi)
+    ry = cy.take(ci) - origin[:, 1].take(pi)
+    dist2 = rx * rx + ry * ry
+    fwd = rx * np.cos(heading).take(pi) + ry * np.sin(heading).take(pi)
     keep = (
         (dist2 < (reach * reach)[pi]) & (fwd > -3.0) & (feet.owner[ci] != self_ids[pi])
     )
@@ -451,8 +454,9 @@ def path_hits(
     pi, ci = pi[keep], ci[keep]
     if len(pi) == 0:
         return PathHits(q_hit, owner, speed_along)
-    diff = samples[pi] - feet.centres[ci][:, None, :]  # (P, K, 2)
-    d2 = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
+    dx = samples[..., 0].take(pi, axis=0) - cx.take(ci)[:, None]  # (P, K)
+    dy = samples[..., 1].take(pi, axis=0) - cy.take(ci)[:, None]
+    d2 = dx * dx + dy * dy
     reach_c = half_width[pi] + feet.radii[ci]
     inside = d2 < (reach_c * reach_c)[:, None]
     if feet.time_s is not None and speed is not None:
