@@ -70,6 +70,7 @@ _DRIVE = int(VehicleMode.DRIVE)
 _GRANTED = int(ActorFlag.GRANTED)
 _RUNS_RED = int(ActorFlag.RUNS_RED)
 _STATIC = int(ActorFlag.STATIC)
+_KEEPS_LANE = int(ActorFlag.NO_LANE_CHANGE | ActorFlag.GRANTED)
 _HORIZONS_S = np.asarray(PREDICTION_HORIZONS_S, dtype=np.float64)
 
 
@@ -192,6 +193,12 @@ FOLLOWER_IDM = IDMParams(
 
 def _clear(flags: np.ndarray, idx: np.ndarray | int, flag: int) -> None:
     flags[idx] &= ~np.int64(flag)
+
+
+def _member(values: np.ndarray, ids: set[int]) -> np.ndarray:
+    """Whether each of ``values`` is one of ``ids`` (np.isin, for the few
+    dozen values of a tick a set lookup is several times quicker)."""
+    return np.fromiter((v in ids for v in values.tolist()), bool, len(values))
 
 
 class Traffic:
@@ -463,7 +470,7 @@ class Traffic:
     # -- junction permission -------------------------------------------------
     def _may_enter(self, i: int, stop_dist: float, inputs: TrafficInputs) -> bool:
         """The shared junction rule for vehicle ``i`` (a refusal is noted)."""
-        if self.flags[i] & ActorFlag.RUNS_RED:
+        if self.flags[i] & _RUNS_RED:
             return True
         decision = may_enter(
             self.town,
@@ -745,7 +752,7 @@ class Traffic:
         for k in asking:
             i = int(drive[k])
             if due[k] and self._may_enter(i, max(float(remaining[k]), 0.0), inputs):
-                self.flags[i] |= int(ActorFlag.GRANTED)
+                self.flags[i] |= _GRANTED
                 for occ in inputs.occupancy.get(int(self.lane[i]), ()):
                     if occ.key == self.aid[i]:
                         occ.granted = True  # the next car asking sees it
@@ -787,7 +794,7 @@ class Traffic:
                 self._extend_path(i)
                 self.stopped_at[i] = np.nan
                 if was_connector:
-                    _clear(self.flags, i, ActorFlag.GRANTED)
+                    _clear(self.flags, i, _GRANTED)
 
     def _lane_changes(self, drive: np.ndarray, dt: float, occupancy: Occupancy) -> None:
         cfg = self.cfg
@@ -796,10 +803,7 @@ class Traffic:
         for i in due:
             i = int(i)
             self.lc_timer[i] = cfg.lane_change_period_s
-            if (
-                self.flags[i] & (ActorFlag.NO_LANE_CHANGE | ActorFlag.GRANTED)
-                or self.v[i] < 1.0
-            ):
+            if self.flags[i] & _KEEPS_LANE or self.v[i] < 1.0:
                 continue
             lane = self.town.lanes[int(self.lane[i])]
             # not just after a junction (cars still leave it) nor just before one
@@ -901,10 +905,11 @@ class Traffic:
         self.still_s[drive] = np.where(still, self.still_s[drive] + dt, 0.0)
         # standing behind a static obstacle, directly or at the end of a queue
         # that ends at one (a few links are enough in practice)
-        behind_static = still & np.isin(self.blocker[drive], list(self.static_ids))
+        blocker = self.blocker[drive]
+        behind_static = still & _member(blocker, self.static_ids)
         for _ in range(4 if behind_static.any() else 0):
-            waiting_ids = self.aid[drive[behind_static]]
-            grown = behind_static | (still & np.isin(self.blocker[drive], waiting_ids))
+            waiting_ids = set(self.aid[drive[behind_static]].tolist())
+            grown = behind_static | (still & _member(blocker, waiting_ids))
             if (grown == behind_static).all():
                 break
             behind_static = grown
@@ -916,7 +921,7 @@ class Traffic:
             self._respawn(int(i))
         for i in drive[self.still_s[drive] > cfg.head_on_respawn_s]:
             i = int(i)
-            if self.mode[i] == VehicleMode.FREE:
+            if self.mode[i] == _FREE:
                 continue
             if (
                 self.blocker[i] == EGO_ID

@@ -195,6 +195,7 @@ class World:
         self.t = 0.0
         self.tick = 0
         self._actors_now: dict[str, np.ndarray] | None = None
+        """The actors as they stand (None once a host method moved them)."""
         self._prepared: tuple[TrafficDecision, np.ndarray] | None = None
         """This tick's NPC decisions and the vehicles walkers see (prepare)."""
         start = self.route.dense[0]
@@ -277,6 +278,7 @@ class World:
         """Place a (scenario) vehicle on ``lane`` at ``s``; returns its actor id."""
         aid = self._new_id()
         self.traffic.add(aid, lane, s, v=v, flags=flags, mode=mode, lateral_m=lateral_m)
+        self._actors_now = None
         if flags is not None and flags & ActorFlag.STATIC:
             self._static_dirty = True
         return aid
@@ -302,6 +304,7 @@ class World:
         if slot is not None:
             self.traffic.release(slot)
             self._static_dirty = True
+            self._actors_now = None
 
     def set_route(self, aid: int, lanes: list[int]) -> None:
         """Make a vehicle take ``lanes`` next."""
@@ -325,6 +328,7 @@ class World:
         start_s: float,
         kind: ActorKind = ActorKind.PEDESTRIAN,
     ) -> Walker:
+        self._actors_now = None
         return self.peds.add_scripted(
             self._new_id(), path, speed_mps, start_s, kind=kind
         )
@@ -353,6 +357,7 @@ class World:
             }
         )
         self._static_dirty = True
+        self._actors_now = None
         return aid
 
     def _update_statics(self) -> None:
@@ -730,7 +735,6 @@ class World:
         if self.ended is not None or self._prepared is not None:
             return
         self.events = []
-        self._actors_now = None
         for scenario in self.scenarios:
             if not scenario.fired and self.progress_m >= scenario.trigger_m:
                 scenario.fired = True
@@ -753,7 +757,9 @@ class World:
             self._scene_static = self._static_scene()
             self._update_statics()
         self._signals = self._signal_states()
-        actors = self._actors()
+        # as the last step left them, unless a scenario moved them since
+        actors = self._current_actors()
+        self._actors_now = actors
         cols = [actors[k] for k in ("ids", "x", "y", "yaw", "v", "length", "width")]
         # NPCs see the ego's whole box, corners too: it may stand at any angle
         # across their path (in a junction, mid-pass), unlike cars in lanes
@@ -777,9 +783,10 @@ class World:
                 avoid_xy=np.vstack(avoid) if avoid else np.zeros((0, 2)),
             )
         )
+        kinds = actors["kinds"]
         vehicles = np.column_stack(
             (actors["x"], actors["y"], actors["yaw"], actors["v"])
-        )[np.isin(actors["kinds"], (int(ActorKind.VEHICLE), int(ActorKind.BICYCLE)))]
+        )[(kinds == int(ActorKind.VEHICLE)) | (kinds == int(ActorKind.BICYCLE))]
         self._prepared = (decision, vehicles)
 
     def step(self, control: Control) -> list[WorldEvent]:
