@@ -255,6 +255,12 @@ class LaneIndex:
         self.seg_len = np.concatenate(seg_len)
         d = self.b - self.a
         self.heading = np.arctan2(d[:, 1], d[:, 0])
+        # per segment as plain values: nearby's few picks read them in Python
+        self._lane_list: list[int] = self.lane.tolist()
+        self._a_list: list[list[float]] = self.a.tolist()
+        self._d_list: list[list[float]] = d.tolist()
+        self._s0_list: list[float] = self.s0.tolist()
+        self._seg_len_list: list[float] = self.seg_len.tolist()
         self._cells: dict[tuple[int, int], np.ndarray] = {}
         lo = np.floor(np.minimum(self.a, self.b) / self.CELL_M).astype(int)
         hi = np.floor(np.maximum(self.a, self.b) / self.CELL_M).astype(int)
@@ -295,30 +301,28 @@ class LaneIndex:
         idx = self.candidates(x, y, radius_m)
         if len(idx) == 0:
             return []
-        dist, t = segment_distance(np.array([[x, y]]), self.a[idx], self.b[idx])
-        dist, t = dist[0], t[0]
-        keep = dist <= radius_m
-        idx, dist, t = idx[keep], dist[keep], t[keep]
-        order = np.argsort(dist, kind="stable")
-        # the closest segment of each lane: its first place in that order
-        lanes = self.lane[idx[order]]
-        _, first = np.unique(lanes, return_index=True)
-        pick = order[np.sort(first)]
-        i = idx[pick]
-        a, seg = self.a[i], self.b[i] - self.a[i]
-        cross = seg[:, 0] * (y - a[:, 1]) - seg[:, 1] * (x - a[:, 0])
-        d = dist[pick]
-        offset = np.where(cross >= 0, d, -d)
-        along = self.s0[i] + t[pick] * self.seg_len[i]
-        return list(
-            zip(
-                self.lane[i].tolist(),
-                along.tolist(),
-                offset.tolist(),
-                d.tolist(),
-                strict=True,
-            )
+        dist, t = segment_distance(
+            np.array([[x, y]]), self.a.take(idx, axis=0), self.b.take(idx, axis=0)
         )
+        dist, t = dist[0], t[0]
+        keep = np.flatnonzero(dist <= radius_m)
+        dist_kept, t_kept = dist[keep].tolist(), t[keep].tolist()
+        segments = idx[keep].tolist()
+        out: list[tuple[int, float, float, float]] = []
+        seen: set[int] = set()
+        # the closest segment of each lane: its first in order of distance
+        for k in np.argsort(dist[keep], kind="stable").tolist():
+            i = segments[k]
+            lane = self._lane_list[i]
+            if lane in seen:
+                continue
+            seen.add(lane)
+            (ax, ay), (dx, dy) = self._a_list[i], self._d_list[i]
+            d = dist_kept[k]
+            cross = dx * (y - ay) - dy * (x - ax)
+            along = self._s0_list[i] + t_kept[k] * self._seg_len_list[i]
+            out.append((lane, along, d if cross >= 0 else -d, d))
+        return out
 
 
 class Town:
