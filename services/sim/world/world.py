@@ -648,48 +648,47 @@ class World:
         idx = np.flatnonzero(tr.active)
         walkers = self.peds.walkers
         props = self.props
-        ids = [
-            np.array([EGO_ID]),
-            tr.aid[idx],
-            np.array([w.aid for w in walkers], dtype=np.int64),
-            np.array([p["id"] for p in props], dtype=np.int64),
-        ]
-        kinds = [
-            np.array([int(ActorKind.VEHICLE)]),
-            tr.kind[idx].astype(np.int64),
-            np.array([int(w.kind) for w in walkers], dtype=np.int64),
-            np.full(len(props), int(ActorKind.STATIC)),
-        ]
-
-        def col(
-            name_e: float, tr_arr: np.ndarray, walk: list[float], prop: list[float]
-        ) -> np.ndarray:
-            return np.concatenate(
-                ([name_e], tr_arr[idx], np.array(walk, float), np.array(prop, float))
-            )
-
+        first_walker = 1 + len(idx)
+        first_prop = first_walker + len(walkers)
+        ids = np.empty(first_prop + len(props), dtype=np.int64)
+        kinds = np.empty_like(ids)
+        ids[0], kinds[0] = EGO_ID, int(ActorKind.VEHICLE)
+        ids[1:first_walker], kinds[1:first_walker] = tr.aid[idx], tr.kind[idx]
+        # x, y, yaw, v, length, width: one row each
+        cols = np.empty((6, len(ids)))
         e = self.ego
+        cols[:, 0] = (e.x, e.y, e.yaw, e.v, e.length, e.width)
+        for row, values in zip(
+            cols, (tr.x, tr.y, tr.yaw, tr.v, tr.length, tr.width), strict=True
+        ):
+            values.take(idx, out=row[1:first_walker])
+        if walkers:
+            ids[first_walker:first_prop] = [w.aid for w in walkers]
+            kinds[first_walker:first_prop] = [int(w.kind) for w in walkers]
+            cols[:, first_walker:first_prop] = np.array(
+                [[w.x, w.y, w.yaw, w.v, w.length_m, w.width_m] for w in walkers],
+                dtype=float,
+            ).T
+        if props:
+            ids[first_prop:] = [p["id"] for p in props]
+            kinds[first_prop:] = int(ActorKind.STATIC)
+            cols[:, first_prop:] = np.array(
+                [
+                    [p["x"], p["y"], p["yaw"], 0.0, p["length"], p["width"]]
+                    for p in props
+                ],
+                dtype=float,
+            ).T
+        x, y, yaw, v, length, width = cols
         return {
-            "ids": np.concatenate(ids),
-            "kinds": np.concatenate(kinds),
-            "x": col(e.x, tr.x, [w.x for w in walkers], [p["x"] for p in props]),
-            "y": col(e.y, tr.y, [w.y for w in walkers], [p["y"] for p in props]),
-            "yaw": col(
-                e.yaw, tr.yaw, [w.yaw for w in walkers], [p["yaw"] for p in props]
-            ),
-            "v": col(e.v, tr.v, [w.v for w in walkers], [0.0] * len(props)),
-            "length": col(
-                e.length,
-                tr.length,
-                [w.length_m for w in walkers],
-                [p["length"] for p in props],
-            ),
-            "width": col(
-                e.width,
-                tr.width,
-                [w.width_m for w in walkers],
-                [p["width"] for p in props],
-            ),
+            "ids": ids,
+            "kinds": kinds,
+            "x": x,
+            "y": y,
+            "yaw": yaw,
+            "v": v,
+            "length": length,
+            "width": width,
             "slots": idx,
         }
 
