@@ -34,8 +34,8 @@ from services.driving.corridor import (
     PREDICTION_HORIZONS_S,
     SAMPLE_Q_M,
     Footprints,
+    footprints,
     path_hits,
-    predicted_footprints,
 )
 from services.driving.geometry import wrap_angle
 from services.driving.kinematics import (
@@ -58,7 +58,14 @@ from services.driving.right_of_way import (
 )
 from services.driving.road import Town
 
-__all__ = ["EgoPose", "Traffic", "TrafficConfig", "TrafficDecision", "TrafficInputs"]
+__all__ = [
+    "ActorBoxes",
+    "EgoPose",
+    "Traffic",
+    "TrafficConfig",
+    "TrafficDecision",
+    "TrafficInputs",
+]
 
 PATH_DEPTH = 5
 """Upcoming lanes kept per vehicle."""
@@ -156,13 +163,29 @@ class EgoPose:
 
 
 @dataclass(frozen=True)
+class ActorBoxes:
+    """Oriented boxes of actors, one entry per actor in each array."""
+
+    ids: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    v: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+
+
+@dataclass(frozen=True)
 class TrafficInputs:
     """Everything one traffic tick reads from the rest of the world."""
 
     dt_s: float
     t_s: float
-    feet: Footprints
-    """Footprints of every actor now (vehicles, walkers, props, the ego)."""
+    ego_feet: Footprints
+    """Footprints of the ego now, covering its whole box."""
+    boxes: ActorBoxes
+    """Every other actor now (vehicles, walkers, props): traffic covers
+    them with circles together with its own predicted boxes, in one go."""
     occupancy: Occupancy
     """Drivers by lane, the ego included, for the junction rule."""
     signal_states: np.ndarray
@@ -433,10 +456,15 @@ class Traffic:
         """Lane and s at distance ``dist`` (n, K) ahead along each vehicle's path."""
         return self.table.along(self.lane[idx], self.s[idx], self.path[idx], dist)
 
-    def predicted(
-        self, drive: np.ndarray, poses: np.ndarray, headings: np.ndarray
+    def _feet(
+        self,
+        drive: np.ndarray,
+        poses: np.ndarray,
+        headings: np.ndarray,
+        inputs: TrafficInputs,
     ) -> Footprints:
-        """Where moving cars in or near a junction will be shortly.
+        """Footprints of the ego, of every other actor now and of where
+        moving cars in or near a junction will be shortly.
 
         ``poses`` (n, H, 2) and ``headings`` (n, H) are where each driving
         car ``drive`` (n,) stands along its path after the
@@ -453,18 +481,25 @@ class Traffic:
         )
         rows = np.flatnonzero((self.v[drive] > 1.0) & near_junction)
         m = drive[rows]
-        if len(m) == 0:
-            return Footprints.empty()
+        h = len(_HORIZONS_S)
         p = poses[rows].reshape(-1, 2)
-        return predicted_footprints(
-            self.aid[m],
-            p[:, 0],
-            p[:, 1],
-            headings[rows].reshape(-1),
-            self.v[m],
-            self.length[m],
-            self.width[m],
-            _HORIZONS_S,
+        b = inputs.boxes
+
+        def now_then(now: np.ndarray, ahead: np.ndarray) -> np.ndarray:
+            return np.concatenate((now, ahead))
+
+        return Footprints.join(
+            inputs.ego_feet,
+            footprints(
+                now_then(b.ids, self.aid[m].repeat(h)),
+                now_then(b.x, p[:, 0]),
+                now_then(b.y, p[:, 1]),
+                now_then(b.yaw, headings[rows].reshape(-1)),
+                now_then(b.v, self.v[m].repeat(h)),
+                now_then(b.length, self.length[m].repeat(h)),
+                now_then(b.width, self.width[m].repeat(h)),
+                time_s=now_then(np.zeros(len(b.x)), np.tile(_HORIZONS_S, len(m))),
+            ),
         )
 
     # -- junction permission -------------------------------------------------
@@ -515,10 +550,7 @@ class Traffic:
         poses, headings = self.table.pose(lanes_a, s_a)
         lanes_k, pts, heads = lanes_a[:, :k], poses[:, :k], headings[:, :k]
         half_w = self.width[drive] / 2 + cfg.corridor_margin_m
-        feet = Footprints.join(
-            inputs.feet,
-            self.predicted(drive, poses[:, k + 1 :], headings[:, k + 1 :]),
-        )
+        feet = self._feet(drive, poses[:, k + 1 :], headings[:, k + 1 :], inputs)
         hits = path_hits(
             np.column_stack((self.x[drive], self.y[drive])),
             self.yaw[drive],
@@ -661,14 +693,8 @@ class Traffic:
         cfg = self.cfg
         gap = np.full(len(drive), np.inf)
         speed = np.zeros(len(drive))
-        feet = inputs.feet
-        mine = feet.owner == EGO_ID
-        if feet.time_s is not None:
-            mine &= feet.time_s == 0
-        if not mine.any():
-            return gap, speed
         ego = inputs.ego
-        centres, radii = feet.centres[mine], feet.radii[mine]
+        centres, radii = inputs.ego_feet.centres, inputs.ego_feet.radii
         dx, dy = ego.x_m - self.x[drive], ego.y_m - self.y[drive]
         fwd = dx * np.cos(self.yaw[drive]) + dy * np.sin(self.yaw[drive])
         facing = np.cos(ego.yaw_rad - self.yaw[drive]) < 0.0

@@ -16,7 +16,7 @@ import numpy as np
 from schemas.common import EGO_ID, ActorFlag, VehicleMode
 from schemas.route import RouteSpec
 from schemas.sim import ActorKind, SignalState
-from services.driving.corridor import Footprints, footprints
+from services.driving.corridor import footprints
 from services.driving.geometry import box_corners, point_in_polygon, wrap_angle
 from services.driving.kinematics import (
     EGO_LENGTH_M,
@@ -48,6 +48,7 @@ from services.sim.world.scenarios import Scenario, build_scenario
 from services.sim.world.sensors import Scene, SensorRig, SensorSpec
 from services.sim.world.towns import load_town
 from services.sim.world.traffic import (
+    ActorBoxes,
     EgoPose,
     Traffic,
     TrafficConfig,
@@ -762,10 +763,7 @@ class World:
         cols = [actors[k] for k in ("ids", "x", "y", "yaw", "v", "length", "width")]
         # NPCs see the ego's whole box, corners too: it may stand at any angle
         # across their path (in a junction, mid-pass), unlike cars in lanes
-        feet = Footprints.join(
-            footprints(*(c[:1] for c in cols), cover_excess_m=EGO_COVER_EXCESS_M),
-            footprints(*(c[1:] for c in cols)),
-        )
+        ego_feet = footprints(*(c[:1] for c in cols), cover_excess_m=EGO_COVER_EXCESS_M)
         e = self.ego
         avoid = [self.peds.states()[:, :2]] if self.peds.walkers else []
         if self.props:
@@ -774,7 +772,8 @@ class World:
             TrafficInputs(
                 dt_s=self.dt,
                 t_s=self.t,
-                feet=feet,
+                ego_feet=ego_feet,
+                boxes=ActorBoxes(*(c[1:] for c in cols)),
                 occupancy=self._occupancy(),
                 signal_states=self._signals,
                 signal_left_s=self._signal_left,
@@ -839,9 +838,10 @@ class World:
         if self.t < until:
             steer += float(self._noise_rng.normal(0.0, std_s))
             throttle += float(self._noise_rng.normal(0.0, std_t))
-        steer = float(np.clip(steer, -1.0, 1.0))
-        throttle = float(np.clip(throttle, 0.0, 1.0))
-        brake = float(np.clip(control.brake, 0.0, 1.0))
+        # min(max()) is np.clip for a float, signed zeros and NaN alike
+        steer = float(min(max(steer, -1.0), 1.0))
+        throttle = float(min(max(throttle, 0.0), 1.0))
+        brake = float(min(max(control.brake, 0.0), 1.0))
         e.applied = Control(steer, throttle, brake)
         e.delta += (steer * p.max_steer_rad - e.delta) * min(dt / p.steer_tau_s, 1.0)
         accel = (
