@@ -459,6 +459,7 @@ class Traffic:
     def _feet(
         self,
         drive: np.ndarray,
+        junction: np.ndarray,
         poses: np.ndarray,
         headings: np.ndarray,
         inputs: TrafficInputs,
@@ -470,16 +471,10 @@ class Traffic:
         car ``drive`` (n,) stands along its path after the
         ``PREDICTION_HORIZONS_S`` at its speed. Elsewhere cars follow each
         other in lanes, which the present footprints already cover;
-        predictions matter where paths cross.
+        predictions matter where paths cross: ``junction`` (n,) marks the
+        cars in or near a junction.
         """
-        lane = self.lane[drive]
-        nxt = self.path[drive, 0]
-        near_junction = self.table.is_connector[lane] | (
-            self.table.is_connector[np.maximum(nxt, 0)]
-            & (nxt >= 0)
-            & (self.table.length[lane] - self.s[drive] < 35.0)
-        )
-        rows = np.flatnonzero((self.v[drive] > 1.0) & near_junction)
+        rows = np.flatnonzero((self.v[drive] > 1.0) & junction)
         m = drive[rows]
         h = len(_HORIZONS_S)
         p = poses[rows].reshape(-1, 2)
@@ -540,17 +535,28 @@ class Traffic:
         q = SAMPLE_Q_M
         k = len(q)
         v = self.v[drive]
+        lane, s, length = self.lane[drive], self.s[drive], self.length[drive]
+        nxt = self.path[drive, 0]
+        has_next = nxt >= 0
+        next_or_0 = np.maximum(nxt, 0)
+        in_junction = self.table.is_connector[lane]
+        to_junction = self.table.is_connector[next_or_0] & has_next
         # every place looked up along the paths at once: the path samples,
         # the pure-pursuit target, the predicted positions
         dist = np.empty((n, k + 1 + len(_HORIZONS_S)))
         dist[:, :k] = q
-        dist[:, k] = self._look_ahead(drive, v)
+        dist[:, k] = self._look_ahead(lane, next_or_0, has_next, v)
         dist[:, k + 1 :] = v[:, None] * _HORIZONS_S
         lanes_a, s_a = self.along(drive, dist)
         poses, headings = self.table.pose(lanes_a, s_a)
         lanes_k, pts, heads = lanes_a[:, :k], poses[:, :k], headings[:, :k]
         half_w = self.width[drive] / 2 + cfg.corridor_margin_m
-        feet = self._feet(drive, poses[:, k + 1 :], headings[:, k + 1 :], inputs)
+        near_junction = in_junction | (
+            to_junction & (self.table.length[lane] - s < 35.0)
+        )
+        feet = self._feet(
+            drive, near_junction, poses[:, k + 1 :], headings[:, k + 1 :], inputs
+        )
         hits = path_hits(
             np.column_stack((self.x[drive], self.y[drive])),
             self.yaw[drive],
@@ -560,9 +566,9 @@ class Traffic:
             half_w,
             feet,
             q,
-            speed=self.v[drive],
+            speed=v,
         )
-        gap = hits.q_m - self.length[drive] / 2
+        gap = hits.q_m - length / 2
         lead_v = np.maximum(hits.speed_along_mps, 0.0)
         self.blocker[drive] = hits.owner
         head_gap, head_v = self._head_on_ahead(drive, pts, heads, half_w, inputs)
@@ -571,18 +577,14 @@ class Traffic:
         v0 = look_ahead_speed(
             self.table.speed_cap[lanes_k] * factor[:, None],
             q,
-            self.table.speed_cap[self.lane[drive]] * factor,
+            self.table.speed_cap[lane] * factor,
         )
         override = ~np.isnan(self.speed_override[drive])
         v0 = np.where(override, np.minimum(v0, self.speed_override[drive]), v0)
         # junction entries: only cars on a lane that ends at a junction they
         # are about to enter
-        nxt = self.path[drive, 0]
-        approaching = ~self.table.is_connector[self.lane[drive]] & (nxt >= 0)
-        approaching &= self.table.is_connector[np.maximum(nxt, 0)]
-        remaining = (
-            self.table.stop_s[self.lane[drive]] - self.s[drive] - self.length[drive] / 2
-        )
+        approaching = ~in_junction & to_junction
+        remaining = self.table.stop_s[lane] - s - length / 2
         approaching &= (
             remaining
             < v * v / (2 * cfg.approach_decel_mps2) + cfg.approach_margin_m + 1.0
@@ -590,7 +592,9 @@ class Traffic:
         # a car queued behind another that stops before the line has nothing to ask yet
         approaching &= gap > remaining - 1.0
         _clear(self.flags, drive[~approaching], _GRANTED)
-        stop_gap = self._junction_gates(drive, approaching, remaining, v, inputs)
+        stop_gap = self._junction_gates(
+            drive, lane, next_or_0, approaching, remaining, v, inputs
+        )
         use_stop = stop_gap < gap
         gap = np.where(use_stop, stop_gap, gap)
         lead_v = np.where(use_stop, 0.0, lead_v)
@@ -632,14 +636,20 @@ class Traffic:
         )
         return TrafficDecision(drive, acc, steer, inputs)
 
-    def _look_ahead(self, drive: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Pure-pursuit look-ahead of each driving car (shorter for the
-        tightest curve of its lane and the next)."""
+    def _look_ahead(
+        self,
+        lane: np.ndarray,
+        next_or_0: np.ndarray,
+        has_next: np.ndarray,
+        v: np.ndarray,
+    ) -> np.ndarray:
+        """Pure-pursuit look-ahead of cars on ``lane`` at speed ``v`` (shorter
+        for the tightest curve of the lane and the next, ``next_or_0``
+        where ``has_next``)."""
         base, per_mps, lo, hi = self.cfg.look_ahead_m
-        nxt = self.path[drive, 0]
         kappa = np.maximum(
-            self.table.max_curvature[self.lane[drive]],
-            np.where(nxt >= 0, self.table.max_curvature[np.maximum(nxt, 0)], 0.0),
+            self.table.max_curvature[lane],
+            np.where(has_next, self.table.max_curvature[next_or_0], 0.0),
         )
         return curve_look_ahead(np.clip(base + per_mps * v, lo, hi), kappa)
 
@@ -722,6 +732,8 @@ class Traffic:
     def _junction_gates(
         self,
         drive: np.ndarray,
+        lane: np.ndarray,
+        next_or_0: np.ndarray,
         approaching: np.ndarray,
         remaining: np.ndarray,
         v: np.ndarray,
@@ -731,11 +743,12 @@ class Traffic:
 
         Signals, unserved stop signs and held grants are decided for all
         cars at once; only cars that may go are checked one by one.
+        ``lane`` and ``next_or_0`` are the cars' lanes and next lanes (0
+        where none).
         """
         rules = self.cfg.right_of_way
         t = inputs.t_s
         gap = np.full(len(drive), np.inf)
-        lane = self.lane[drive]
         runs_red = (self.flags[drive] & _RUNS_RED) != 0
         group = self.table.signal_group[lane]
         states, left_s = inputs.signal_states, inputs.signal_left_s
@@ -748,7 +761,7 @@ class Traffic:
         arrived &= stopped_at_line(v, remaining)
         self.stopped_at[drive[arrived]] = t
         granted = (self.flags[drive] & _GRANTED) != 0
-        left_turn = self.table.turn_left[np.maximum(self.path[drive, 0], 0)]
+        left_turn = self.table.turn_left[next_or_0]
         held = ~runs_red & must_stop_for_signal(
             state,
             remaining,
