@@ -68,7 +68,12 @@ class Physics:
         """Actor ids of NPC vehicle pairs that touched (diagnostics)."""
         self._bodies: dict[int, tuple[pymunk.Body, pymunk.Shape]] = {}
         self._last_ids: np.ndarray | None = None
-        self._order = np.zeros(0, dtype=np.int64)
+        self._slots = 0
+        """Bodies in the space, in its native order."""
+        self._at = np.zeros(0, dtype=np.int64)
+        """The native slots that hold an actor ..."""
+        self._actor_of = np.zeros(0, dtype=np.int64)
+        """... and the index of that actor in :meth:`sync`'s arrays."""
         for poly in buildings:
             shape = pymunk.Poly(self.space.static_body, [tuple(p) for p in poly])
             shape.collision_type = STATIC
@@ -175,19 +180,22 @@ class Physics:
         native = np.frombuffer(buf.int_buf(), dtype=np.int64)
         index_of_body = {self._bodies[int(a)][0].id: k for k, a in enumerate(ids)}
         # -1: a body that is not an actor (the static body keeps its origin pose)
-        self._order = np.array(
+        order = np.array(
             [index_of_body.get(int(b), -1) for b in native], dtype=np.int64
         )
+        self._slots = len(order)
+        self._at = np.flatnonzero(order >= 0)
+        self._actor_of = order[self._at]
         self._set_poses(x, y, yaw)
 
     def _set_poses(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> None:
         """Write every kinematic body's pose in one batched call."""
-        order = self._order
-        mine = order >= 0
-        rows = np.zeros((len(order), 3))
-        rows[mine] = np.column_stack((yaw[order[mine]], x[order[mine]], y[order[mine]]))
+        # angle, x, y per body: rows here, columns in the buffer
+        poses = np.zeros((3, self._slots))
+        for row, values in zip(poses, (yaw, x, y), strict=True):
+            row[self._at] = values.take(self._actor_of)
         buf = pymunk.batch.Buffer()
-        buf.set_float_buf(rows.tobytes())
+        buf.set_float_buf(poses.T.tobytes())
         pymunk.batch.set_space_bodies(
             self.space,
             pymunk.batch.BodyFields.ANGLE | pymunk.batch.BodyFields.POSITION,
