@@ -448,9 +448,25 @@ def _shipped_routes() -> set[tuple[str, int | None, tuple[str, ...]]]:
     return out
 
 
+PLANNER_SPELL_SETTINGS = (
+    "planner_rate_per_s",
+    "planner_turn_rate_per_s",
+    "planner_duration_s",
+)
+"""The perturbation settings that matter only with planner spells."""
+
+
 def _settings_key(cfg: CollectConfig) -> dict:
-    """Settings that must match to continue a dataset (all but the frame target)."""
-    return cfg.model_dump(mode="json", exclude={"frames"})
+    """Settings that must match to continue a dataset (all but the frame
+    target). Without planner spells their settings are left out, so a
+    dataset resumes from any checkout (the default checkpoint's path is the
+    checkout's) and datasets from before planner spells resume too."""
+    if cfg.planner_spells:
+        return cfg.model_dump(mode="json", exclude={"frames"})
+    key = cfg.model_dump(mode="json", exclude={"frames", "planner_checkpoint"})
+    for name in PLANNER_SPELL_SETTINGS:
+        del key["perturb"][name]
+    return key
 
 
 def _open_manifest(out: Path, cfg: CollectConfig) -> Manifest:

@@ -246,3 +246,16 @@ def test_an_unusable_planner_checkpoint_is_a_clear_error(tmp_path: Path) -> None
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ConfigError, match=r"planner\.pt"):
         StackDriver(bad)
+
+
+def test_datasets_without_planner_spells_resume_from_any_checkout() -> None:
+    from services.fast_planner.collect import _settings_key
+
+    plain = _settings_key(CollectConfig())
+    moved = _settings_key(CollectConfig(planner_checkpoint=Path("/elsewhere/p.pt")))
+    assert plain == moved and "planner_checkpoint" not in plain
+    assert "planner_rate_per_s" not in plain["perturb"]
+    spells = CollectConfig(perturb=PerturbConfig(planner_rate_per_s=0.1))
+    other = spells.model_copy(update={"planner_checkpoint": Path("/elsewhere/p.pt")})
+    # with planner spells, the planner that drove is part of the dataset
+    assert _settings_key(spells) != _settings_key(other)
