@@ -203,7 +203,8 @@ class HandoffConfig(ServiceConfig):
         description=(
             "... while the car has stood there for at most this long, through "
             "the light's phases (longer than any red phase of the towns' signal "
-            "cycles); standing longer, a standing plan is a stalled planner"
+            "cycles); standing longer before a light or a stop sign, the car is "
+            "stuck and the stop is a protective stop (the slow system is asked)"
         ),
     )
 

@@ -21,11 +21,19 @@ their own values, so moving traffic is described as the planner saw it.
 tick and for vehicles only: a standing car whose velocity head reads a few
 m/s would otherwise be predicted to roll into the path and hold the car
 for good. Pedestrians keep their own speeds (a walker can step into the
-place another one stood). Pure: plain arrays in and out.
+place another one stood).
+
+:class:`StandingPoses` keeps, for the same controller, the pose of each
+standing vehicle as it was read while it lay ahead of the car. Once a
+parked car is beside the ego, half of it out of the front camera's view,
+one frame's box can sit a metre and a half too far into the lane and turn
+by 40 degrees; its corner then pokes into the ego's path and holds it for
+good beside an ordinary parked car. Pure: plain arrays in and out.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -33,9 +41,9 @@ import numpy as np
 
 from schemas.common import ActorKind
 from schemas.planner import OBJECT_COLUMNS
-from services.driving.geometry import to_world
+from services.driving.geometry import to_local, to_world, wrap_angle
 
-__all__ = ["DetectionMemory", "MemoryConfig", "VehicleSpeeds"]
+__all__ = ["DetectionMemory", "MemoryConfig", "StandingPoses", "VehicleSpeeds"]
 
 _COL = {name: k for k, name in enumerate(OBJECT_COLUMNS)}
 
@@ -192,6 +200,121 @@ class VehicleSpeeds:
         if not self._frames or sim_time_s - self._frames[-1][0] >= self.every_s - 1e-6:
             self._frames.append((sim_time_s, xy[vehicle]))
         return rows.astype(np.float32)
+
+
+@dataclass
+class _Standing:
+    """One standing vehicle: its world pose and whether it was seen ahead."""
+
+    xy: np.ndarray
+    yaw: float
+    seen_ahead: bool
+    last_s: float
+
+
+class StandingPoses:
+    """Standing vehicles keep the pose read while they lay ahead of the car.
+
+    A vehicle detection slower than ``standing_mps`` is matched (nearest
+    first, within ``gate_m``, world frame) to the standing vehicles of the
+    last ``forget_s``; a view from beside or behind goes first to a vehicle
+    seen ahead, within ``beside_gate_m`` (those views are the poor ones: the
+    box drifts towards the ego by up to two metres). A detection whose
+    centre lies at least ``ahead_m`` in front of the ego's centre is a good
+    view: it updates the match
+    (smoothed by ``smoothing``, the weight of the new view). Any other view
+    of a vehicle that has had a good one is replaced by that pose (position
+    and heading; size, speed, class and score stay the frame's own).
+
+    Nothing else changes: moving vehicles, people and props, and a vehicle
+    that moves beyond ``gate_m`` or speeds past ``standing_mps`` (it is
+    unmatched or left out, and keeps its own reading at once).
+    """
+
+    def __init__(
+        self,
+        ahead_m: float = 3.0,
+        gate_m: float = 2.0,
+        beside_gate_m: float = 2.5,
+        standing_mps: float = 1.0,
+        forget_s: float = 1.0,
+        smoothing: float = 0.3,
+    ) -> None:
+        self.ahead_m, self.gate_m, self.beside_gate_m = ahead_m, gate_m, beside_gate_m
+        self.standing_mps, self.forget_s = standing_mps, forget_s
+        self.smoothing = smoothing
+        self._seen: list[_Standing] = []
+        self._last_s = -math.inf
+
+    def reset(self) -> None:
+        self._seen.clear()
+        self._last_s = -math.inf
+
+    def update(
+        self, sim_time_s: float, objects: np.ndarray, pose: tuple[float, float, float]
+    ) -> np.ndarray:
+        """``objects`` (ego-frame rows) with the poses of standing vehicles
+        seen ahead earlier, float32; this frame's views are kept."""
+        rows = _rows(objects).copy()
+        if sim_time_s < self._last_s:
+            self._seen.clear()  # time went back: a restarted route
+        self._last_s = sim_time_s
+        self._seen = [v for v in self._seen if sim_time_s - v.last_s <= self.forget_s]
+        standing = np.flatnonzero(
+            (np.round(rows[:, _COL["kind"]]) == int(ActorKind.VEHICLE))
+            & (rows[:, _COL["speed_mps"]] < self.standing_mps)
+        )
+        if len(standing) == 0:
+            return rows.astype(np.float32)
+        xy = _world_xy(rows[standing], pose)
+        yaw = pose[2] + rows[standing, _COL["yaw_rad"]]
+        ahead = rows[standing, _COL["x_m"]] >= self.ahead_m
+        # a view from beside goes to a vehicle seen ahead first, the nearest
+        # otherwise; it may lie further off (its reading is the poorer one)
+        pairs: list[tuple[bool, float, int, int]] = []
+        for j, v in enumerate(self._seen):
+            d = np.hypot(xy[:, 0] - v.xy[0], xy[:, 1] - v.xy[1])
+            beside = ~ahead & v.seen_ahead
+            ok = (d <= self.gate_m) | (beside & (d <= self.beside_gate_m))
+            pairs += [(not beside[i], float(d[i]), i, j) for i in np.flatnonzero(ok)]
+        matched: dict[int, int] = {}
+        used: set[int] = set()
+        for _, _, i, j in sorted(pairs):
+            if i not in matched and j not in used:
+                matched[i] = j
+                used.add(j)
+        born: list[_Standing] = []
+        for i, k in enumerate(standing.tolist()):
+            j = matched.get(i)
+            if j is None and not ahead[i]:
+                # a second box for a vehicle already seen well: the same vehicle
+                j = self._nearest_seen_ahead(xy[i])
+            if j is None:
+                born.append(_Standing(xy[i], float(yaw[i]), bool(ahead[i]), sim_time_s))
+                continue
+            v = self._seen[j]
+            v.last_s = sim_time_s
+            if ahead[i]:
+                w = self.smoothing if v.seen_ahead else 1.0
+                v.xy = (1.0 - w) * v.xy + w * xy[i]
+                v.yaw = float(v.yaw + w * wrap_angle(float(yaw[i]) - v.yaw))
+                v.seen_ahead = True
+            elif v.seen_ahead:
+                local = to_local(v.xy[None, :], *pose)[0]
+                rows[k, _COL["x_m"]], rows[k, _COL["y_m"]] = local
+                rows[k, _COL["yaw_rad"]] = float(wrap_angle(v.yaw - pose[2]))
+            else:
+                v.xy, v.yaw = xy[i], float(yaw[i])
+        self._seen += born
+        return rows.astype(np.float32)
+
+    def _nearest_seen_ahead(self, xy: np.ndarray) -> int | None:
+        best, best_d = None, self.beside_gate_m
+        for j, v in enumerate(self._seen):
+            d = float(np.hypot(*(xy - v.xy)))
+            if v.seen_ahead and d <= best_d:
+                best, best_d = j, d
+        return best
 
 
 def _rows(objects: np.ndarray) -> np.ndarray:

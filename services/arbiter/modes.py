@@ -52,11 +52,12 @@ __all__ = [
 
 @dataclass
 class SignalWait:
-    """How long the car has stood before a signalised junction, whatever
-    held it meanwhile (the red, or a plan that stands at the green). Up to
-    a limit longer than any red phase that is waiting for the light; beyond
-    it a plan that stands is a stalled planner (at a green it does not
-    dare, say), and the stop counts as a protective stop."""
+    """How long the car has stood before a signalised or stop-controlled
+    junction, whatever held it meanwhile (the red, crossing traffic, or a
+    plan that stands at the green). Up to a limit longer than any red phase
+    that is waiting for the light; beyond it the car is stuck (a light
+    misread, a plan that does not dare), and the stop counts as a
+    protective stop."""
 
     waited_s: float = 0.0
 
@@ -67,6 +68,12 @@ class SignalWait:
         the car is the plan's own stop) still counts as waiting for the light."""
         self.waited_s = self.waited_s + dt_s if standing_at_signal else 0.0
         return standing_at_signal and plan_stands and self.waited_s <= limit_s
+
+    def stalled(self, limit_s: float) -> bool:
+        """The car has stood before the light for longer than any red phase:
+        whatever holds it (a light or sign misread, a plan that stands), it
+        is stuck, and the stop is a protective stop."""
+        return self.waited_s > limit_s
 
 
 class SlowStatus(enum.StrEnum):

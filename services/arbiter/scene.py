@@ -343,12 +343,13 @@ def build_query(
     if place is None or town is None:
         road = RoadContext(in_junction=plan.junction_prob > 0.5)
         rule = JunctionRule.NONE
-        lane_index, count, width, offset = 0, 1, 3.5, 0.0
+        lane_index, count, width, offset, heading_error = 0, 1, 3.5, 0.0, 0.0
     else:
         road, rule = road_context(town, place)
         lane_index = place.lane.index
         count = lane_count(town, place.lane)
         width, offset = place.lane.width_m, place.offset_m
+        heading_error = float(wrap_angle(pose[2] - place.lane.heading_at(place.s_m)))
     offered = offered_decisions(
         road, lane_width_m=width, ego_width_m=EGO_WIDTH_M, holder_static=holder_static
     )
@@ -372,6 +373,7 @@ def build_query(
         lane_count=max(count, lane_index + 1),
         lane_width_m=width,
         lateral_offset_m=round(offset, 2),
+        heading_error_rad=round(heading_error, 3),
         next_command=route[0],
         next_command_distance_m=round(max(route[1], 0.0), 1),
         junction_rule=rule,

@@ -66,7 +66,7 @@ from schemas.topics import (
     SENSORS,
 )
 from services.arbiter.config import ArbiterConfig
-from services.arbiter.memory import DetectionMemory, VehicleSpeeds
+from services.arbiter.memory import DetectionMemory, StandingPoses, VehicleSpeeds
 from services.arbiter.modes import (
     Answer,
     Effect,
@@ -174,6 +174,7 @@ class ArbiterService:
         )
         self.fast = FastController(self.cfg.fast)
         self.vehicle_speeds = VehicleSpeeds()
+        self.standing_poses = StandingPoses()
         self._tracked_plan: tuple[Plan, Plan] | None = None
         self.slow = SlowController(self.cfg.slow, self.cfg.fast)
         self.pose = PoseFilter(self.cfg.gnss_gain)
@@ -264,8 +265,10 @@ class ArbiterService:
             else None
         )
         self._line = self._map_line(ahead, route_xy, frame)
+        if plan is not None:
+            plan = self._tracked(plan, pose)
         fast = (
-            self.fast.step(self._tracked(plan, pose), frame.speed_mps, t, self._line)
+            self.fast.step(plan, frame.speed_mps, t, self._line)
             if plan is not None
             else None
         )
@@ -275,23 +278,30 @@ class ArbiterService:
         answer = self._answer_due(frame, fast)
         # standing before a light: waiting for it for as long as a red phase
         # lasts, whatever holds the car meanwhile (the light, or a plan that
-        # stands at its green); standing longer, the planner has stalled
+        # stands at its green); standing longer before a light or a stop
+        # sign, the car is stuck (a misread light, a plan that never finds
+        # its gap) and the stop is a protective stop
         at_signal = self.signal_wait.update(
             frame.speed_mps < cfg.handoff.held_speed_mps
             and ahead is not None
-            and ahead[0] is JunctionRule.SIGNAL
             and ahead[1] <= cfg.handoff.signal_stall_m,
-            fast is not None and fast.rule is Rule.PLAN_STOP,
+            fast is not None
+            and fast.rule is Rule.PLAN_STOP
+            and ahead is not None
+            and ahead[0] is JunctionRule.SIGNAL,
             dt,
             cfg.handoff.signal_stall_s,
         )
+        stalled = self.signal_wait.stalled(cfg.handoff.signal_stall_s)
         inputs = HandoffInputs(
             sim_time_s=t,
             dt_s=dt,
             plan_age_s=age,
             speed_mps=frame.speed_mps,
-            obstacle_hold=bool(fast and fast.obstacle_hold) and not at_signal,
-            traffic_stop=bool(fast and fast.traffic_stop) or at_signal,
+            obstacle_hold=(bool(fast and fast.obstacle_hold) and not at_signal)
+            or stalled,
+            traffic_stop=(bool(fast and fast.traffic_stop) or at_signal)
+            and not stalled,
             llm_enabled=self.client is not None,
             live_workers=len(self.client.live()) if self.client else 0,
             answer=answer,
@@ -323,6 +333,7 @@ class ArbiterService:
         self.route = _Route(route_id=frame.route_id)
         self.fast.reset()
         self.vehicle_speeds.reset()
+        self.standing_poses.reset()
         self._tracked_plan = None
         self.slow.stop()
         self.pose.reset()
@@ -378,11 +389,14 @@ class ArbiterService:
 
     def _tracked(self, plan: Plan, pose: tuple[float, float, float]) -> Plan:
         """``plan`` with vehicle speeds checked against their displacement
-        (:class:`VehicleSpeeds`), once per plan."""
+        (:class:`VehicleSpeeds`) and standing vehicles at the pose they were
+        read at ahead of the car (:class:`StandingPoses`), once per plan.
+        Both controllers and the slow system's questions see these."""
         if self._tracked_plan is None or self._tracked_plan[0] is not plan:
             objects = self.vehicle_speeds.update(
                 plan.sim_time_s, np.asarray(plan.objects), pose
             )
+            objects = self.standing_poses.update(plan.sim_time_s, objects, pose)
             self._tracked_plan = (plan, plan.model_copy(update={"objects": objects}))
         return self._tracked_plan[1]
 

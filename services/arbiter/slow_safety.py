@@ -25,7 +25,9 @@ A decision names a manoeuvre of ``services.slow_llm.decisions.DECISION_TABLE``
   it is committed, or it has stood ``blocked_abort_s`` unable to go on;
 - reports the decision completed when its condition holds: the obstacle
   passed by ``pass_margin_m`` and the car on its target line, or the
-  progress of ``min_progress_m`` driven. Its duration is the handoff's.
+  progress of ``min_progress_m`` driven and the car out of any junction
+  (the planner takes over badly halfway through a turn). Its duration is
+  the handoff's.
 """
 
 from __future__ import annotations
@@ -150,6 +152,12 @@ def reference_line(
     return Polyline(pts[keep])
 
 
+def _in_junction(town: Town | None, pose: tuple[float, float, float]) -> bool:
+    """Whether the car stands on a junction connector (False off the map)."""
+    place = town.locate(pose[0], pose[1], pose[2]) if town is not None else None
+    return place is not None and town is not None and town.lanes[place[0]].is_connector
+
+
 def _route_distance(lane: Lane, route: np.ndarray) -> float:
     probe = lane.position(np.linspace(0.0, lane.length, 5))
     d = np.hypot(
@@ -232,6 +240,8 @@ class _Run:
     blocked_since_s: float | None = None
     committed: bool = False
     notes: list[str] = field(default_factory=list)
+    town: Town | None = None
+    """The lane model, to tell when the car is inside a junction."""
 
 
 class SlowController:
@@ -336,6 +346,7 @@ class SlowController:
             oncoming=oncoming,
             shift_s=s0,
             shift_offset_m=o0,
+            town=town,
         )
         return ""
 
@@ -491,9 +502,13 @@ class SlowController:
         if m.decision is not Decision.STOP and run.phase is Phase.MOVE:
             done = False
             if m.lateral is Lateral.KEEP:
-                done = (m.min_progress_m > 0 and progress >= m.min_progress_m) or (
-                    run.holder is not None and passed
-                )
+                # the distance driven ends it out of a junction, never in one:
+                # the planner takes over badly halfway through a turn
+                done = (
+                    m.min_progress_m > 0
+                    and progress >= m.min_progress_m
+                    and not _in_junction(run.town, pose)
+                ) or (run.holder is not None and passed)
             elif run.holder is not None:
                 done = passed and on_line
             elif m.lateral in (Lateral.LANE_LEFT, Lateral.LANE_RIGHT):

@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 
 from schemas.common import ActorKind
-from services.arbiter.memory import DetectionMemory, MemoryConfig, VehicleSpeeds
+from services.arbiter.memory import (
+    DetectionMemory,
+    MemoryConfig,
+    StandingPoses,
+    VehicleSpeeds,
+)
 from services.driving.geometry import to_local
 
 DT_S = 0.05
@@ -137,3 +142,75 @@ def test_vehicle_speeds_a_car_setting_off_keeps_its_own_speed() -> None:
         if k == 39:
             assert out[0, 3] < 0.1  # stood 2 s: standing, whatever the head said
     assert out is not None and out[0, 3] == pytest.approx(2.0 * 1.45)
+
+
+def _beside_misread(x: float, y: float, k: int) -> tuple[float, float, float]:
+    """The planner's reading of a parked car: good ahead, drifting beside.
+
+    Once the car's centre is behind 1 m ahead, every other frame puts the box
+    1.5 m towards the ego and turns it by 40 degrees (as the planner does)."""
+    if x > 1.0 or k % 2:
+        return x, y, 0.0
+    return x, y + 1.5, math.radians(40.0)
+
+
+def test_standing_poses_a_parked_car_beside_keeps_the_pose_seen_ahead() -> None:
+    poses = StandingPoses()
+    parked = np.array([[20.0, -3.6]])  # world frame, at the kerb
+    out = None
+    k = 0
+    for k in range(200):  # 4 m/s up to beside the car, then 20 s standing there
+        t = k * DT_S
+        pose = (min(4.0 * t, 20.5), 0.0, 0.0)
+        here = to_local(parked, *pose)[0]
+        x, y, yaw = _beside_misread(float(here[0]), float(here[1]), k)
+        objects = np.array([row(x, y, 0.1, 0.8, ActorKind.VEHICLE)])
+        objects[0, 2] = yaw
+        out = poses.update(t, objects, pose)
+        if x < 1.0:
+            assert out[0, 1] == pytest.approx(-3.6, abs=0.05)
+            assert out[0, 2] == pytest.approx(0.0, abs=1e-3)
+            assert out[0, 3] == pytest.approx(0.1)  # speed, size, score: its own
+    for j in range(400):
+        t = (k + 1 + j) * DT_S
+        x, y, yaw = _beside_misread(-0.5, -3.6, j)
+        objects = np.array([row(x, y, 0.1, 0.8, ActorKind.VEHICLE)])
+        objects[0, 2] = yaw
+        out = poses.update(t, objects, (20.5, 0.0, 0.0))
+        assert out[0, 1] == pytest.approx(-3.6, abs=0.05)
+    assert out is not None
+
+
+def test_standing_poses_a_second_box_beside_is_the_car_seen_ahead() -> None:
+    poses = StandingPoses()
+    seen = np.array([row(6.0, -3.6, 0.0, 0.9, ActorKind.VEHICLE)])
+    poses.update(0.0, seen, (0.0, 0.0, 0.0))
+    both = np.array(
+        [
+            row(0.5, -3.5, 0.0, 0.9, ActorKind.VEHICLE),
+            row(0.5, -1.6, 0.0, 0.7, ActorKind.VEHICLE),  # the same car, read twice
+        ]
+    )
+    out = poses.update(0.05, both, (5.5, 0.0, 0.0))
+    assert out[:, 1] == pytest.approx([-3.6, -3.6], abs=1e-4)
+
+
+def test_standing_poses_leave_moving_traffic_people_and_a_car_pulling_out() -> None:
+    poses = StandingPoses()
+    t = 0.0
+    for k in range(40):  # a parked car seen ahead, the ego drives up beside it
+        t = k * DT_S
+        pose = (min(4.0 * t, 10.0), 0.0, 0.0)
+        here = to_local(np.array([[10.0, -3.6]]), *pose)[0]
+        poses.update(t, np.array([row(*here, 0.0, 0.9, ActorKind.VEHICLE)]), pose)
+    pose = (10.0, 0.0, 0.0)
+    pulling_out = row(0.5, -2.5, 1.5, 0.9, ActorKind.VEHICLE)  # moves: 1.5 m/s
+    oncoming = row(0.0, 3.5, 8.0, 0.9, ActorKind.VEHICLE)
+    walker = row(0.5, -2.4, 0.0, 0.9, ActorKind.PEDESTRIAN)
+    objects = np.array([pulling_out, oncoming, walker])
+    out = poses.update(t + DT_S, objects, pose)
+    assert out == pytest.approx(objects.astype(np.float32))
+    poses.reset()
+    standing = np.array([row(0.5, -2.5, 0.0, 0.9, ActorKind.VEHICLE)])
+    # never seen ahead: its own reading is all there is
+    assert poses.update(0.0, standing, pose) == pytest.approx(standing)

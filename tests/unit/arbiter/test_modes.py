@@ -365,3 +365,18 @@ def test_the_wait_at_a_signal_runs_on_through_its_red_phases() -> None:
         greens.append([wait.update(True, True, 0.05, 90.0) for _ in range(400)])
     assert all(greens[0])  # at the first green the car has stood 30-50 s
     assert not any(greens[-1])  # by the last it has stood over 200 s
+
+
+def test_standing_before_a_light_or_sign_longer_than_a_red_lasts_is_stuck() -> None:
+    """Held by the light or the sign itself (crossing traffic that never
+    leaves a gap, a light read red at green), the car is stuck all the same
+    once it has stood longer than any red phase: then its stop counts as a
+    protective stop and the slow system is asked."""
+    wait = SignalWait()
+    for _ in range(1800):  # 90 s held by the sign: not the plan's own wait
+        assert not wait.update(True, False, 0.05, 90.0)
+        assert not wait.stalled(90.0)
+    wait.update(True, False, 0.05, 90.0)
+    assert wait.stalled(90.0)
+    wait.update(False, False, 0.05, 90.0)  # it moved: the clock restarts
+    assert not wait.stalled(90.0)

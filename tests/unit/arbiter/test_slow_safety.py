@@ -15,6 +15,8 @@ from services.arbiter.config import FastSafetyConfig, SlowSafetyConfig
 from services.arbiter.modes import SlowStatus
 from services.arbiter.safety import FastController, MapStopLine, Rule
 from services.arbiter.slow_safety import SlowController, offset_profile
+from services.driving.geometry import Polyline
+from services.driving.road import Lane, Town
 from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad, straight_town
 
 CFG = SlowSafetyConfig()
@@ -244,3 +246,60 @@ def test_no_sideways_move_when_the_obstacle_is_too_close_to_steer_round() -> Non
         sim_time_s=0.0,
     )
     assert "too close to steer round" in error
+
+
+def _town_with_junction(junction_from_m: float, junction_to_m: float) -> Town:
+    """One lane along +x, cut by a junction connector between two x values."""
+
+    def line(x0: float, x1: float) -> Polyline:
+        x = np.linspace(x0, x1, max(int(x1 - x0), 2))
+        return Polyline(np.column_stack((x, np.zeros_like(x))))
+
+    spans = [
+        (-60.0, junction_from_m),
+        (junction_from_m, junction_to_m),
+        (junction_to_m, 460.0),
+    ]
+    lanes = [
+        Lane(
+            k,
+            k,
+            line(*span),
+            3.5,
+            13.9,
+            junction_id=0 if k == 1 else -1,
+            successors=[k + 1] if k < 2 else [],
+            predecessors=[k - 1] if k > 0 else [],
+        )
+        for k, span in enumerate(spans)
+    ]
+    base = straight_town()
+    return Town(
+        name="junction",
+        seed=0,
+        nodes=base.nodes,
+        lanes=lanes,
+        roads=[],
+        junctions=[],
+        signal_groups=[],
+        stop_signs=[],
+        crosswalks=[],
+        sidewalks=[],
+        buildings=[],
+        walk_paths=[],
+        parking_spots=[],
+    )
+
+
+def test_proceed_does_not_hand_back_inside_a_junction() -> None:
+    """Its distance reached halfway through a junction, PROCEED drives on to
+    the junction's exit: the planner takes over badly mid-turn."""
+    town = _town_with_junction(20.0, 45.0)
+    road = StraightRoad(ego=Ego(x=12.0), plan_speed_mps=0.0)
+    log = execute(road, Decision.PROCEED, holder=None, seconds=20.0, town=town)
+    assert log.status is SlowStatus.COMPLETED
+    assert road.ego.x > 45.0  # out of the junction, not at 12 + 15 m
+    before = StraightRoad(ego=Ego(x=-30.0), plan_speed_mps=0.0)
+    log = execute(before, Decision.PROCEED, holder=None, seconds=20.0, town=town)
+    assert log.status is SlowStatus.COMPLETED
+    assert before.ego.x < -10.0  # the distance ends it where no junction is
