@@ -7,6 +7,8 @@ perception and the HD map (never from truth); a worker answers with a
 
 from __future__ import annotations
 
+import math
+
 from pydantic import Field
 
 from schemas.base import Message, Stamped, WireEnum
@@ -102,6 +104,13 @@ class SceneQuery(Stamped):
     lane_width_m: float = Field(default=3.5, gt=0.0)
     lateral_offset_m: float = Field(
         default=0.0, description="ego centre from its lane centre, left positive [m]"
+    )
+    heading_error_rad: float = Field(
+        default=0.0,
+        ge=-math.pi,
+        le=math.pi,
+        description="ego heading minus its lane's heading, left positive [rad]: "
+        "objects are placed in lanes along the lane, not along the car",
     )
     next_command: NavCommand = Field(
         default=NavCommand.LANE_FOLLOW, description="next navigation command"

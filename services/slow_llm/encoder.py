@@ -402,9 +402,14 @@ def _perceive(
         kind = ActorKind(round(float(obj[_COL["kind"]])))
     except ValueError:
         kind = ActorKind.STATIC
-    # lateral position from the ego's lane centre, left positive
-    d = y + query.lateral_offset_m
-    half_lat = _lateral_half_extent(yaw, length, width)
+    # lateral position from the ego's lane centre, left positive, across the
+    # lane (the car may stand at an angle to it: then a car straight ahead
+    # of its bonnet may well be in the next lane)
+    turn = query.heading_error_rad
+    c, s = math.cos(turn), math.sin(turn)
+    d = x * s + y * c + query.lateral_offset_m
+    yaw_lane = yaw + turn
+    half_lat = _lateral_half_extent(yaw_lane, length, width)
     gap = max(
         0.0,
         math.hypot(x, y) - EGO_LENGTH_M / 2 - _along_half_extent(yaw, length, width),
@@ -458,7 +463,9 @@ def _perceive(
         speed=Speed.of(speed),
         motion=motion,
         closing=closing,
-        towards_lane=not in_lane and speed >= STILL_MPS and (-vy * d) > 0.3,
+        towards_lane=not in_lane
+        and speed >= STILL_MPS
+        and (-speed * math.sin(yaw_lane) * d) > 0.3,
         in_front=x > 0.0 and abs(y) - half_lat < EGO_WIDTH_M / 2 + FRONT_MARGIN_M,
         uncertain=score < UNCERTAIN_SCORE,
         holder=holder,

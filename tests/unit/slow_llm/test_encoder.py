@@ -170,6 +170,19 @@ def test_lane_assignment_uses_the_ego_lateral_offset() -> None:
     assert p.occupancy is Occupancy.RIGHT_PART
 
 
+def test_lane_assignment_follows_the_lane_when_the_car_stands_at_an_angle() -> None:
+    """Turned 15 degrees to the left of its lane (stopped halfway into a
+    swerve), the car has an oncoming car straight ahead of its bonnet: that
+    car is in the oncoming lane, not in the ego's."""
+    ahead = obj(14.0, 0.0, yaw=math.pi - math.radians(15.0))  # along its lane
+    turned = describe(query([ahead], heading_error_rad=math.radians(15.0)))
+    p = turned.participants[0]
+    assert p.lane == 1 and p.side is LaneSide.LEFT
+    assert p.occupancy is Occupancy.NONE
+    straight = describe(query([ahead])).participants[0]
+    assert straight.lane == 0  # read along the car, it would block the lane
+
+
 def test_half_in_lane_room_to_pass() -> None:
     half = describe(query([obj(10.0, -1.6)])).participants[0]
     assert half.occupancy is Occupancy.RIGHT_PART
