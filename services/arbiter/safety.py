@@ -547,6 +547,26 @@ class FastController:
             map_line=map_line,
         )
 
+    @staticmethod
+    def _held_before_the_sign(
+        scene: Scene, chosen: Constraint, constraints: list[Constraint]
+    ) -> bool:
+        """An object standing well short of a stop sign's line holds the car,
+        not the sign: its stop is a protective stop (a parked car the car
+        cannot pass 15 m before a stop sign would otherwise hold it for good
+        with no stop timer running). A light keeps its own rule (a queue at
+        a red is waiting for the light)."""
+        if chosen.rule not in OBSTACLE_RULES or scene.now is None:
+            return False
+        if {c.rule for c in constraints if c.rule in TRAFFIC_RULES} - {
+            Rule.STOP_SIGN,
+            Rule.STOP_SIGN_WAIT,
+        }:
+            return False
+        line = scene.line_m(JunctionRule.STOP)
+        gap = scene.now.distance_m - HALF_LENGTH_M
+        return line is not None and gap + scene.cfg.stop_near_line_m < line
+
     def step(
         self,
         plan: Plan,
@@ -599,6 +619,8 @@ class FastController:
             raw_path if scene.plan_speed_mps >= cfg.plan_stop_speed_mps else None, v
         )
         traffic = any(c.rule in TRAFFIC_RULES for c in constraints)
+        if traffic and self._held_before_the_sign(scene, chosen, constraints):
+            traffic = False
         holder_row, holder_gap, holder_speed = -1, None, 0.0
         stalled = chosen.rule is Rule.PLAN_STOP and not traffic
         if scene.now is not None:

@@ -329,6 +329,23 @@ def test_after_a_full_stop_at_a_sign_a_close_object_keeps_the_car_standing() -> 
     assert road.ego.front_x < line + 1.0 and road.ego.v < 0.05
 
 
+def test_a_car_standing_well_short_of_a_stop_sign_holds_the_car_not_the_sign() -> None:
+    """15 m before a stop sign's line, a parked car the ego cannot pass holds
+    it: an obstacle hold (the stop timer runs), not a stop for the sign."""
+    line = 70.0
+    parked = Body(line - 15.0, 0.0, 0.0, 0.0)
+    road = StraightRoad(ego=Ego(v=8.0), bodies=[parked], plan_speed_mps=8.0)
+    results = drive(road, 20.0, stop_sign_at(line))
+    assert road.ego.v < 0.05 and road.ego.front_x < parked.x
+    assert results[-1].obstacle_hold and not results[-1].traffic_stop
+    # at the line with a car just across it: while it stops, the sign holds it
+    beyond = Body(line + 9.0, 0.0, 0.0, 0.0)
+    at_sign = StraightRoad(ego=Ego(v=8.0), bodies=[beyond], plan_speed_mps=8.0)
+    results = drive(at_sign, 20.0, stop_sign_at(line))
+    waits = [r for r in results if r.rule is Rule.STOP_SIGN_WAIT]
+    assert waits and all(r.traffic_stop and not r.obstacle_hold for r in waits)
+
+
 def test_ignores_a_slower_car_in_the_next_lane_and_an_oncoming_car() -> None:
     beside = Body(15.0, 3.5, 0.0, 3.0)
     oncoming = Body(60.0, 3.5, math.pi, 10.0)
