@@ -214,8 +214,14 @@ def straight_town(
                 right_marking=LaneMarking.KERB,
             )
         )
+    return town_of_lanes("straight", lanes)
+
+
+def town_of_lanes(name: str, lanes: list[Lane]) -> Town:
+    """A town of these lanes alone along x in [-60, 460] (no roads, junction
+    records, signals or surroundings)."""
     return Town(
-        name="straight",
+        name=name,
         seed=0,
         nodes={"a": np.array([-60.0, 0.0]), "b": np.array([460.0, 0.0])},
         lanes=lanes,

@@ -17,7 +17,13 @@ from services.arbiter.safety import FastController, MapStopLine, Rule
 from services.arbiter.slow_safety import SlowController, offset_profile
 from services.driving.geometry import Polyline
 from services.driving.road import Lane, Town
-from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad, straight_town
+from tests.unit.arbiter.roadworld import (
+    Body,
+    Ego,
+    StraightRoad,
+    straight_town,
+    town_of_lanes,
+)
 
 CFG = SlowSafetyConfig()
 
@@ -273,22 +279,7 @@ def _town_with_junction(junction_from_m: float, junction_to_m: float) -> Town:
         )
         for k, span in enumerate(spans)
     ]
-    base = straight_town()
-    return Town(
-        name="junction",
-        seed=0,
-        nodes=base.nodes,
-        lanes=lanes,
-        roads=[],
-        junctions=[],
-        signal_groups=[],
-        stop_signs=[],
-        crosswalks=[],
-        sidewalks=[],
-        buildings=[],
-        walk_paths=[],
-        parking_spots=[],
-    )
+    return town_of_lanes("junction", lanes)
 
 
 def test_proceed_does_not_hand_back_inside_a_junction() -> None:
