@@ -221,10 +221,10 @@ class StandingPoses:
     seen ahead, within ``beside_gate_m`` (those views are the poor ones: the
     box drifts towards the ego by up to two metres). A detection whose
     centre lies at least ``ahead_m`` in front of the ego's centre is a good
-    view: it updates the match
-    (smoothed by ``smoothing``, the weight of the new view). Any other view
-    of a vehicle that has had a good one is replaced by that pose (position
-    and heading; size, speed, class and score stay the frame's own).
+    view: it updates the match (smoothed by ``smoothing``, the weight of
+    the new view). Any other view of a vehicle that has had a good one is
+    replaced by that pose (position and heading; size, speed, class and
+    score stay the frame's own).
 
     Nothing else changes: moving vehicles, people and props, and a vehicle
     that moves beyond ``gate_m`` or speeds past ``standing_mps`` (it is

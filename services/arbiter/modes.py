@@ -70,9 +70,10 @@ class SignalWait:
         return standing_at_signal and plan_stands and self.waited_s <= limit_s
 
     def stalled(self, limit_s: float) -> bool:
-        """The car has stood before the light for longer than any red phase:
-        whatever holds it (a light or sign misread, a plan that stands), it
-        is stuck, and the stop is a protective stop."""
+        """The car has stood before the light or the sign for longer than
+        any red phase: whatever holds it (a light misread, crossing traffic
+        the plan never finds its gap in), it is stuck, and the stop is a
+        protective stop."""
         return self.waited_s > limit_s
 
 
