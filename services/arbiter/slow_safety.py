@@ -154,8 +154,10 @@ def reference_line(
 
 def _in_junction(town: Town | None, pose: tuple[float, float, float]) -> bool:
     """Whether the car stands on a junction connector (False off the map)."""
-    place = town.locate(pose[0], pose[1], pose[2]) if town is not None else None
-    return place is not None and town is not None and town.lanes[place[0]].is_connector
+    if town is None:
+        return False
+    place = town.locate(*pose)
+    return place is not None and town.lanes[place[0]].is_connector
 
 
 def _route_distance(lane: Lane, route: np.ndarray) -> float:
