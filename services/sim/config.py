@@ -44,6 +44,14 @@ class SimConfig(ServiceConfig):
         "(agents fetch the map and build their lane model when a route starts; "
         "a shorter wait would make the run depend on the machine's speed)",
     )
+    resend_s: float = Field(
+        default=0.5,
+        gt=0.0,
+        description="lockstep: while ControlCommand(k) has not come, send tick "
+        "k's frames again after this much wall time (the world stream drops "
+        "under congestion, and an agent that joined late missed them; agents "
+        "answer each tick once, so a repeat changes nothing else)",
+    )
     max_defer_s: float = Field(
         default=60.0,
         gt=0.0,

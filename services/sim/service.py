@@ -3,8 +3,9 @@ and runs routes in lockstep or realtime (DESIGN §4, §5).
 
 Lockstep: publish SensorFrame(k) and WorldTruth(k), let the NPCs decide
 their controls (``World.prepare``, which needs no ego control), wait for
-ControlCommand(k) (up to ``control_timeout_s``; on timeout the previous
-command is applied and a late control counted), then step. Realtime: tick
+ControlCommand(k) (up to ``control_timeout_s``, sending tick k's frames
+again every ``resend_s`` meanwhile; on timeout the previous command is
+applied and a late control counted), then step. Realtime: tick
 at wall-clock 20 Hz with the newest command; the drive-by-wire watchdog
 brakes when no command newer than ``watchdog_s`` has arrived.
 """
@@ -31,7 +32,7 @@ from schemas.sim import (
     TimeMode,
 )
 from schemas.topics import ADMIN, CONTROL, DECISIONS, EVENTS, MAP, SENSORS, TRUTH
-from services.common.bus import Bus
+from services.common.bus import Bus, Publisher
 from services.common.log import get_logger
 from services.driving import map_codec
 from services.driving.route import RouteError
@@ -62,6 +63,8 @@ class SimService:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._latest: tuple[ControlCommand, float] | None = None
+        self._sent: list[tuple[Publisher[Any], Any]] = []
+        """The frames of the tick in progress, as sent (lockstep resends them)."""
         self.sensors_pub = bus.publisher(SENSORS)
         self.truth_pub = bus.publisher(TRUTH)
         self.events_pub = bus.publisher(EVENTS)
@@ -146,6 +149,7 @@ class SimService:
             self.record = None
             self._counters: dict[str, float] = {
                 "late_controls": 0,
+                "resent_ticks": 0,
                 "watchdog_brakes": 0,
                 "slow_waits": 0,
                 "slow_wait_s": 0.0,
@@ -194,10 +198,22 @@ class SimService:
 
     # -- the loop ----------------------------------------------------------------
     def _publish_tick(self, world: World) -> None:
+        sent: list[tuple[Publisher[Any], Any]] = []
         if self.sensors_pub.has_subscribers():
-            self.sensors_pub.put(adapters.sensor_frame(world, world.read_sensors()))
+            sent.append(
+                (self.sensors_pub, adapters.sensor_frame(world, world.read_sensors()))
+            )
         if self.truth_pub.has_subscribers():
-            self.truth_pub.put(adapters.world_truth(world, world.truth()))
+            sent.append((self.truth_pub, adapters.world_truth(world, world.truth())))
+        for pub, message in sent:
+            pub.put(message)
+        self._sent = sent
+
+    def _resend_tick(self) -> None:
+        """Send the current tick's frames again (lockstep, no answer yet)."""
+        self._counters["resent_ticks"] += 1
+        for pub, message in self._sent:
+            pub.put(message)
 
     def _event(
         self, world: World, kind: EventKind, message: str, **detail: Any
@@ -223,15 +239,22 @@ class SimService:
         that follows is the one applied.
         """
         deadline = time.monotonic() + timeout_s
+        resend_at = time.monotonic() + self.config.resend_s
         declared_at: float | None = None
         try:
             while True:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
+                now = time.monotonic()
+                if now >= deadline:
                     return None
-                command = self.control_sub.recv(remaining)
+                if declared_at is None and now >= resend_at:
+                    self._resend_tick()
+                    resend_at = now + self.config.resend_s
+                wait = deadline - now
+                if declared_at is None:
+                    wait = min(wait, max(resend_at - now, 0.0))
+                command = self.control_sub.recv(wait)
                 if command is None:
-                    return None
+                    continue
                 if command.tick != tick:
                     continue  # older ticks are stale answers; ignore them
                 if command.defer_s <= 0.0:
@@ -359,6 +382,7 @@ class SimService:
         assert world is not None
         extra = {
             "late_controls": self._counters["late_controls"],
+            "resent_ticks": int(self._counters["resent_ticks"]),
             "watchdog_brakes": self._counters["watchdog_brakes"],
             "slow_waits": int(self._counters["slow_waits"]),
             "slow_wait_s": round(self._counters["slow_wait_s"], 3),

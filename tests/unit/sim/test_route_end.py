@@ -119,3 +119,43 @@ def test_a_slow_first_command_of_a_route_is_waited_for() -> None:
 
     assert late_controls(first_timeout_s=10.0) == 0
     assert late_controls(first_timeout_s=0.1) > 0  # without the longer first wait
+
+
+class _LossyTruth:
+    """A truth subscription that loses the first copy of every 20th frame
+    (the world stream is best-effort: it drops under congestion)."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.lost: set[int] = set()
+
+    def recv(self, timeout_s: float):
+        truth = self.inner.recv(timeout_s)
+        if truth is None or truth.tick % 20 != 7 or truth.tick in self.lost:
+            return truth
+        self.lost.add(truth.tick)
+        return None
+
+
+class _Lossy(ExpertAgent):
+    """An expert whose truth frames are sometimes lost."""
+
+    def __init__(self, bus: Bus) -> None:
+        super().__init__(bus)
+        self.truth = _LossyTruth(self.truth)
+
+
+def test_a_lost_frame_is_sent_again_and_the_run_stays_exact() -> None:
+    def drive(resend_s: float, make_agent=ExpertAgent):
+        cfg = SimConfig(agent_wait_s=10.0, control_timeout_s=0.5, resend_s=resend_s)
+        record, _ = drive_with_expert(cfg, make_agent)
+        assert record.status == "Completed"
+        return record.lead
+
+    exact = drive(resend_s=0.05)
+    lossy = drive(resend_s=0.05, make_agent=_Lossy)
+    assert lossy["late_controls"] == 0 and lossy["resent_ticks"] >= 5
+    assert lossy["trace"] == exact["trace"] and lossy["ticks"] == exact["ticks"]
+    # without the resend, each lost frame costs a tick of the previous command
+    unsent = drive(resend_s=10.0, make_agent=_Lossy)
+    assert unsent["late_controls"] >= 5
