@@ -50,7 +50,9 @@ class SimConfig(ServiceConfig):
         description="lockstep: while ControlCommand(k) has not come, send tick "
         "k's frames again after this much wall time (the world stream drops "
         "under congestion, and an agent that joined late missed them; agents "
-        "answer each tick once, so a repeat changes nothing else)",
+        "answer each tick once, so a repeat changes nothing else; shorter "
+        "than the arbiter's plan_wait_s, so a planner that lost a frame still "
+        "answers before the arbiter gives up on its plan)",
     )
     max_defer_s: float = Field(
         default=60.0,

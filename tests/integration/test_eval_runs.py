@@ -184,13 +184,16 @@ def progress(out: Path) -> int:
 
 
 def comparable(out: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict]:
-    """(global record, records, traces) of a run, less the wall-clock times."""
+    """(global record, records, traces) of a run, less what wall-clock time
+    decides: the durations, and how often the sim sent a frame again while an
+    agent was slow to answer (it changes nothing in the drive)."""
     data = json.loads((out / "results.json").read_text())["_checkpoint"]
     glob = data["global_record"]
     glob["meta"].pop("duration_system")
     records = data["records"]
     for record in records:
         record["meta"].pop("duration_system")
+        record["lead"].pop("resent_ticks")
     traces = {p.name: json.loads(p.read_text()) for p in (out / "traces").iterdir()}
     return glob, records, traces
 

@@ -163,7 +163,7 @@ def essence(record) -> dict:
     """A record without what depends on wall-clock time."""
     r = record.model_dump(mode="json")
     r["meta"].pop("duration_system")
-    for key in ("slow_waits", "slow_wait_s"):
+    for key in ("slow_waits", "slow_wait_s", "resent_ticks"):
         r["lead"].pop(key)
     for decision in r["lead"]["decisions"]:
         decision.pop("latency_s")
