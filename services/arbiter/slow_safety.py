@@ -319,12 +319,16 @@ class SlowController:
             target = float(np.clip(m.offset_m, -room, room))
         s0, o0 = ref.project(pose[0], pose[1])
         holder = None
+        away = False
         if holder_xy is not None:
-            sh, _ = ref.project(*holder_xy)
+            sh, oh = ref.project(*holder_xy)
             if sh > s0:
                 holder = Holder(sh - holder_length_m / 2, sh + holder_length_m / 2)
+            # beside the car's line, on the side it moves away from: the move
+            # needs no room before it (the path's collision rules still judge it)
+            away = (oh - o0) * (target - o0) < 0.0 and abs(oh - o0) > EGO_WIDTH_M / 2
         room = (holder.s_lo - s0 - HALF_LENGTH_M) if holder is not None else np.inf
-        if abs(target - o0) > 1.0 and room < self.cfg.min_room_m:
+        if abs(target - o0) > 1.0 and room < self.cfg.min_room_m and not away:
             return (
                 f"the obstacle is {max(room, 0.0):.1f} m ahead: too close to "
                 "steer round"

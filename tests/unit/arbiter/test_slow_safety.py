@@ -254,6 +254,33 @@ def test_no_sideways_move_when_the_obstacle_is_too_close_to_steer_round() -> Non
     assert "too close to steer round" in error
 
 
+def test_a_car_over_the_kerb_steers_back_past_a_person_beside_its_corner() -> None:
+    """Stopped 2 m right of its lane's centre, a person standing on the kerb
+    just right of its line 1.3 m before the bumper: moving back to the lane
+    is moving away from them, so PROCEED needs no room before them."""
+    person = Body(30.0, -3.4, math.pi, 0.0, 0.6, 0.6, ActorKind.PEDESTRIAN)
+    ego = Ego(x=person.x - 0.3 - 1.3 - 2.3, y=-2.0)
+    road = StraightRoad(ego=ego, bodies=[person], plan_speed_mps=0.0)
+    log = execute(road, Decision.PROCEED, holder=person, seconds=20.0)
+    assert log.status is SlowStatus.COMPLETED, log.reason
+    assert road.ego.x > person.x + 5.0 and abs(road.ego.y) < 0.5  # back in lane
+    assert log.min_clearance[0] > 0.0  # never touched them
+    # the same person straight ahead of the car is too close to steer round
+    ahead = Body(30.0, -2.0, math.pi, 0.0, 0.6, 0.6, ActorKind.PEDESTRIAN)
+    e = Ego(x=ahead.x - 0.3 - 1.3 - 2.3, y=-2.0)
+    error = SlowController(CFG).start(
+        Decision.PROCEED,
+        town=straight_town(),
+        pose=(e.x, e.y, e.yaw),
+        route_xy=np.array([[0.0, 0.0], [400.0, 0.0]]),
+        plan=StraightRoad(ego=e, bodies=[ahead]).plan(),
+        holder_xy=(ahead.x, ahead.y),
+        holder_length_m=ahead.length,
+        sim_time_s=0.0,
+    )
+    assert "too close to steer round" in error
+
+
 def _town_with_junction(junction_from_m: float, junction_to_m: float) -> Town:
     """One lane along +x, cut by a junction connector between two x values."""
 
