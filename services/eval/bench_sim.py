@@ -72,8 +72,8 @@ class TimedSimService(SimService):
     def __init__(self, bus: Bus, config: SimConfig | None, timings_path: Path) -> None:
         super().__init__(bus, config)
         self.timings_path = timings_path
-        self.sensors_pub = _StampedPublisher(self.sensors_pub, self._sent)
-        self.truth_pub = _StampedPublisher(self.truth_pub, self._sent)
+        self.sensors_pub = _StampedPublisher(self.sensors_pub, self._note_sent)
+        self.truth_pub = _StampedPublisher(self.truth_pub, self._note_sent)
         self._rows: list[list[float]] = []
         self._row: list[float] = []
         self._plans: dict[int, tuple[float, float]] = {}
@@ -84,7 +84,7 @@ class TimedSimService(SimService):
             self._plans.clear()
         self._plans[plan.tick] = (time.monotonic(), plan.inference_ms)
 
-    def _sent(self) -> None:
+    def _note_sent(self) -> None:
         row = self._row
         if len(row) == 1:
             row.append(time.monotonic())
