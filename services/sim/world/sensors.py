@@ -316,12 +316,9 @@ class _Edges:
         :meth:`SensorRig.near_scene` keeps (hi_x > x - radius, lo_x < x +
         radius, ... compared as it does)."""
         box = self.rows[_HIX : _NLOY + 1]
-        near = np.empty((len(squares), self.polygons), bool)
-        for i, (x, y, radius) in enumerate(squares):
-            limits = _limits(x, y, radius, box.dtype)[:, None]
-            edge = np.logical_and.reduce(box > limits, axis=0)
-            np.logical_or.reduce(edge.reshape(-1, self.k), axis=1, out=near[i])
-        return near
+        limits = np.stack([_limits(x, y, r, box.dtype) for x, y, r in squares])
+        edge = np.logical_and.reduce(box > limits[:, :, None], axis=1)
+        return np.logical_or.reduce(edge.reshape(len(squares), -1, self.k), axis=2)
 
     def front(self, views: np.ndarray) -> np.ndarray:
         """(V, P, k): the edges :meth:`Scene.facing` keeps for each of the
@@ -567,9 +564,11 @@ class SensorRig:
         )
         in_scene[near_static.polygons :] = True
         front = edges.front(np.array([[x, y], origin], np.float32))
-        lidar = edges.rows[:, edges.visible(in_scene & lidar_near, front[0])]
+        # take keeps the table row-major (rows[:, idx] comes out column-major,
+        # so that each row of it strides through memory in _first_hits)
+        lidar = edges.rows.take(edges.visible(in_scene & lidar_near, front[0]), axis=1)
         seen = edges.visible(in_scene & camera_near, front[1])
-        camera = edges.rows[:, seen]
+        camera = edges.rows.take(seen, axis=1)
         camera_angles = self._camera_angles(yaw)
         n = len(self.ray_angles)
         trig, directions = _directions(
@@ -626,7 +625,7 @@ class SensorRig:
         edges = _Edges.of(scene)
         (near,) = edges.near((x, y, spec.lidar_range_m))
         front = edges.front(np.array([[x, y]], np.float32))[0]
-        rows = edges.rows[:, edges.visible(near, front)]
+        rows = edges.rows.take(edges.visible(near, front), axis=1)
         trig, directions = _directions(self.ray_angles + yaw)
         with np.errstate(divide="ignore", invalid="ignore"):
             dist, hit, _, _ = _first_hits(
@@ -645,8 +644,9 @@ class SensorRig:
         d = dist[keep] + self.rng.normal(
             0.0, spec.lidar_noise_m, int(np.count_nonzero(keep))
         )
-        # cos(angle) of the rays kept is their entry of cos(angles)
-        pts = trig[:, keep]
+        # cos(angle) of the rays kept is their entry of cos(angles); compress
+        # keeps the points row-major, as the arithmetic below wants them
+        pts = trig.compress(keep, axis=1)
         pts *= d
         pts += np.array([[x], [y]])
         return pts
@@ -736,7 +736,7 @@ class SensorRig:
         edges = _Edges.of(scene)
         (near,) = edges.near((origin[0], origin[1], spec.camera_range_m))
         seen = edges.visible(near, edges.front(np.array([origin], np.float32))[0])
-        rows = edges.rows[:, seen]
+        rows = edges.rows.take(seen, axis=1)
         angles = self._camera_angles(yaw)
         _, directions = _directions(angles)
         with np.errstate(divide="ignore", invalid="ignore"):
