@@ -372,9 +372,14 @@ def near_pairs(
     """
     empty = np.zeros(0, dtype=np.int64)
     if len(origin) * len(centres) <= DENSE_PAIRS:
-        dx = centres[None, :, 0] - origin[:, None, 0]
-        dy = centres[None, :, 1] - origin[:, None, 1]
-        near = np.flatnonzero(dx * dx + dy * dy < (reach * reach)[:, None])
+        # contiguous columns: numpy buffers a strided operand of a broadcast
+        dx = np.ascontiguousarray(centres[:, 0]) - origin[:, 0:1]
+        dy = np.ascontiguousarray(centres[:, 1]) - origin[:, 1:2]
+        # dx * dx + dy * dy, squared and summed in place (no more temporaries)
+        dx *= dx
+        dy *= dy
+        dx += dy
+        near = (dx < (reach * reach)[:, None]).ravel().nonzero()[0]
         # divmod of the flat indices: what np.nonzero gives, at a fraction of its cost
         return np.divmod(near, len(centres))
     # a position that is not finite is near nothing
