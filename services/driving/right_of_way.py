@@ -41,6 +41,7 @@ from services.driving.kinematics import time_to_cover
 from services.driving.road import SignalGroup, Town
 
 __all__ = [
+    "CHANGING_LANE_M",
     "Decision",
     "Occupancy",
     "Occupant",
@@ -97,6 +98,9 @@ class RightOfWayConfig:
     way to it (without this, a busy major road shuts a minor one for good)."""
 
 
+CHANGING_LANE_M = 1.0
+"""A driver further than this off its lane's centre line (towards a
+same-direction neighbour) fills that lane too [m]."""
 STOP_SPEED_MPS = 0.05
 """A driver this slow has stopped (Leaderboard 1.0 counts < 0.1 m/s)."""
 STOP_ZONE_M = (-1.5, 3.5)
@@ -145,10 +149,11 @@ class Decision:
 def add_occupant(
     occupancy: Occupancy, town: Town, occ: Occupant, lateral_m: float = 0.0
 ) -> None:
-    """Put ``occ`` on its lane; a driver more than 1 m off its centre line
-    towards a same-direction neighbour (changing lanes) fills that lane too."""
+    """Put ``occ`` on its lane; a driver more than ``CHANGING_LANE_M`` off its
+    centre line towards a same-direction neighbour (changing lanes) fills that
+    lane too."""
     occupancy.setdefault(occ.lane, []).append(occ)
-    if abs(lateral_m) > 1.0:
+    if abs(lateral_m) > CHANGING_LANE_M:
         lane = town.lanes[occ.lane]
         side, same = (
             (lane.left_id, lane.left_same_direction)
