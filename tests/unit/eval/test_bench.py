@@ -7,11 +7,14 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import threading
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
+from schemas import AdminOp
+from services.common.fake_bus import FakeBus, FakeNetwork
 from services.eval.bench import (
     FULL,
     QUICK,
@@ -31,8 +34,12 @@ from services.eval.bench_report import (
     growth,
     missing_or_bad,
 )
+from services.eval.bench_sim import TimedSimService
 from services.eval.bench_stack import BenchStack, timings_sample
 from services.eval.planner_check import PlannerUnavailable, planner_missing
+from services.sim.config import SimConfig
+from services.sim.expert_main import ExpertAgent
+from tests.unit.sim.test_route_end import SHORT, admin, wait_end
 
 TINY = BenchSizes(
     world_ticks=12,
@@ -260,3 +267,36 @@ def test_the_planner_is_measured_or_refused_with_the_reason(tmp_path: Path) -> N
     with pytest.raises(PlannerUnavailable, match="closed_loop_rtf"):
         stack.fast_loop(1.0, 1)
     assert not stack.group.children
+
+
+def test_the_timed_world_service_drives_a_route_and_writes_one_row_a_tick(
+    tmp_path: Path,
+) -> None:
+    """The world service the stack benchmark times: a route driven by the
+    expert in lockstep ends completed, with one timing row per tick."""
+    net = FakeNetwork()
+    sim_bus, agent_bus, eval_bus = (FakeBus(net, run="timed") for _ in range(3))
+    timings = tmp_path / "timings.json"
+    service = TimedSimService(sim_bus, SimConfig(agent_wait_s=10.0), timings)
+    agent = ExpertAgent(agent_bus)
+    stop = threading.Event()
+
+    def drive() -> None:
+        while not stop.is_set():
+            agent.step(0.05)
+
+    thread = threading.Thread(target=drive, daemon=True)
+    try:
+        assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=SHORT, seed=1).ok
+        thread.start()
+        assert admin(eval_bus, AdminOp.START).ok
+        wait_end(eval_bus, 120.0)
+        record = admin(eval_bus, AdminOp.RESULTS).record
+    finally:
+        stop.set()
+        thread.join(5.0)
+        service.close()
+    data = json.loads(timings.read_text())
+    assert record.status == "Completed" and data["status"] == "Completed"
+    assert len(data["rows"]) == record.lead["ticks"]
+    assert all(len(row) == len(data["fields"]) for row in data["rows"])
