@@ -289,8 +289,6 @@ class Scene:
     cone or a warning triangle belong to the obstruction)."""
     vehicles_in_obstruction: int = 0
     """Standing vehicles that are part of a static obstruction."""
-    ego_offset_m: float = 0.0
-    """The ego's centre from its lane's centre, left positive [m]."""
     queue_end_m: float = 0.0
     """From the bumper to the far end of what holds the ego and the vehicles
     standing in line in front of it (0 when nothing holds it)."""
@@ -357,9 +355,6 @@ def _room(free_m: float, lane_width_m: float, nudge_m: float) -> Room:
 LONG_STOP_S = 40.0
 """Stopped for longer than this, a line of standing vehicles on an open road
 is no longer a queue that clears by itself."""
-OFF_CENTRE_M = 0.5
-"""The ego standing this far off its lane's centre or more is said so (and
-following the lane steers it back)."""
 QUEUE_UNSEEN_M = 40.0
 """How far a line of standing vehicles may go on beyond its far end as
 seen, towards a junction it waits for (past the perception's reach)."""
@@ -547,7 +542,6 @@ def describe(query: SceneQuery) -> Scene:
         queue_ahead=queue,
         vehicles_in_obstruction=in_obstruction,
         queue_end_m=queue_end,
-        ego_offset_m=query.lateral_offset_m,
         offered=tuple(query.offered),
     )
 
@@ -780,10 +774,6 @@ def render(scene: Scene) -> str:
     lines.append("")
     lines.append("You (the ego car):")
     lines.append(f"- Speed: {scene.ego_speed.text}; {scene.stopped_for}.")
-    off = _round_half(abs(scene.ego_offset_m))
-    if off >= OFF_CENTRE_M:
-        side = "left" if scene.ego_offset_m > 0 else "right"
-        lines.append(f"- Position: about {off:g} m {side} of your lane's centre.")
     lines.append("")
     lines.append("Participants (from your perception):")
     if scene.participants:

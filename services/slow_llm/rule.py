@@ -26,15 +26,13 @@ from dataclasses import dataclass
 from typing import Any
 
 from schemas.common import ActorKind
-from schemas.llm import Decision, LaneSide
+from schemas.llm import Decision
 from services.slow_llm.decisions import DECISION_TABLE
 from services.slow_llm.encoder import (
     LONG_STOP_S,
-    OFF_CENTRE_M,
     Closing,
     Distance,
     Motion,
-    Occupancy,
     Participant,
     Room,
     Scene,
@@ -268,7 +266,7 @@ class _Reasoner:
         me head-on, or one straight in front of my car as it stands (which
         the lane view misses when I stand off my lane's centre)."""
         for p in self.scene.participants:
-            if not p.ahead or self._steers_away_from(p):
+            if not p.ahead:
                 continue
             head_on = (
                 p.motion is Motion.APPROACHING
@@ -280,19 +278,6 @@ class _Reasoner:
             if head_on or (p.in_front and p.distance.low_m < within_m and not receding):
                 return p
         return None
-
-    def _steers_away_from(self, p: Participant) -> bool:
-        """Following my lane from where I stand off its centre moves me away
-        from ``p``: it stands off my lane, on the side I stand towards (a
-        person on the sidewalk by a car whose wheels went onto the kerb)."""
-        off = self.scene.ego_offset_m
-        return (
-            p.still
-            and p.occupancy is Occupancy.NONE
-            and p.side is not None
-            and abs(off) >= OFF_CENTRE_M
-            and (p.side is LaneSide.LEFT) == (off > 0)
-        )
 
     def _check_proceed(self) -> _Check:
         s = self.scene

@@ -190,19 +190,6 @@ def test_blocked_inside_a_junction_waits() -> None:
     assert decide(q)[0] is Decision.HOLD
 
 
-def test_a_car_over_the_kerb_drives_back_past_a_person_on_the_sidewalk() -> None:
-    """Stopped 2.2 m right of its lane's centre (the right wheels on the
-    kerb), a person stands on the sidewalk just right of the car's line:
-    following the lane steers away from them, so PROCEED is the answer; the
-    same person in front of a car on its lane's centre is waited for."""
-    person = pedestrian(3.7, -1.35)
-    decision, answer = decide(query([person], lateral_offset_m=-2.2))
-    assert decision is Decision.PROCEED, answer
-    text = encode_scene(query([person], lateral_offset_m=-2.2))
-    assert "about 2 m right of your lane's centre" in text
-    assert decide(query([pedestrian(3.7, 0.0)]))[0] is not Decision.PROCEED
-
-
 def test_a_queue_is_not_overtaken() -> None:
     queue = [obj(7.0, 0.0), obj(14.5, 0.0), obj(22.0, 0.1)]
     decision, answer = decide(query(queue))
