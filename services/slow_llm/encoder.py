@@ -289,27 +289,16 @@ class Scene:
     cone or a warning triangle belong to the obstruction)."""
     vehicles_in_obstruction: int = 0
     """Standing vehicles that are part of a static obstruction."""
-    queue_end_m: float = 0.0
-    """From the bumper to the far end of what holds the ego and the vehicles
-    standing in line in front of it (0 when nothing holds it)."""
     stood_long: bool = False
     """Stopped for over ``LONG_STOP_S`` (the top band of the stopped-for text)."""
     offered: tuple[Decision, ...] = ()
 
     @property
     def open_road(self) -> bool:
-        """No light or stop sign ahead within the map's look-ahead, and no
-        junction that a line standing in front of the ego may reach: its far
-        end as seen plus ``QUEUE_UNSEEN_M`` (a queue goes on past what the
-        perception sees, but two cars standing for minutes 190 m before a
-        priority junction do not wait for it)."""
-        junction_in_reach = (
-            self.junction_ahead_m is not None
-            and self.junction_ahead_m <= self.queue_end_m + QUEUE_UNSEEN_M
-        )
+        """No junction, light or stop sign ahead within the map's look-ahead."""
         return not (
             self.in_junction
-            or junction_in_reach
+            or self.junction_ahead_m is not None
             or self.signal_ahead
             or self.red_light
             or self.stop_sign_ahead
@@ -355,9 +344,6 @@ def _room(free_m: float, lane_width_m: float, nudge_m: float) -> Room:
 LONG_STOP_S = 40.0
 """Stopped for longer than this, a line of standing vehicles on an open road
 is no longer a queue that clears by itself."""
-QUEUE_UNSEEN_M = 40.0
-"""How far a line of standing vehicles may go on beyond its far end as
-seen, towards a junction it waits for (past the perception's reach)."""
 
 
 def _stopped_text(stopped_for_s: float) -> str:
@@ -510,7 +496,6 @@ def describe(query: SceneQuery) -> Scene:
     gaps = {p.label: g for p, (g, _) in zip(participants, kept, strict=True)}
     blockage, queue = _blockage(participants, gaps, objects)
     holder = next((p for p in participants if p.holder), None)
-    queue_end = gaps[holder.label] + blockage if holder is not None else 0.0
     in_obstruction = 0
     if holder is not None and holder.kind is ActorKind.STATIC:
         queue, in_obstruction = 0, queue
@@ -541,7 +526,6 @@ def describe(query: SceneQuery) -> Scene:
         blockage_length_m=blockage,
         queue_ahead=queue,
         vehicles_in_obstruction=in_obstruction,
-        queue_end_m=queue_end,
         offered=tuple(query.offered),
     )
 

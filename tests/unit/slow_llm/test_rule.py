@@ -221,9 +221,6 @@ def test_a_line_that_stood_long_on_an_open_road_is_passed_as_an_obstruction() ->
         Decision.STOP,
     )
     assert decide(query(line, stopped_for_s=45.0, junction_m=35.0))[0] is Decision.HOLD
-    # a priority junction far beyond any queue the line could be the tail of
-    far = decide(query(line, stopped_for_s=45.0, junction_m=190.0))[0]
-    assert far is Decision.OVERTAKE_LEFT
     assert decide(query(line, stopped_for_s=45.0, signal=True))[0] is Decision.HOLD
 
 
