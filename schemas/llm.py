@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from pydantic import Field
 
 from schemas.base import Message, Stamped, WireEnum
@@ -112,14 +111,6 @@ class SceneQuery(Stamped):
         le=math.pi,
         description="ego heading minus its lane's heading, left positive [rad]: "
         "objects are placed in lanes along the lane, not along the car",
-    )
-    objects_lane: NDArray("float32", (None, 2)) = Field(
-        default_factory=lambda: np.zeros((0, 2), np.float32),
-        description="per row of objects, from the HD map: lateral offset from "
-        "the centre of the ego's lane at the object's own place along it (the "
-        "lane followed along the route), left positive [m], and heading "
-        "relative to that lane [rad]; round a bend the ego's frame cannot say "
-        "which lane a thing is in. Empty when unknown (off the map)",
     )
     next_command: NavCommand = Field(
         default=NavCommand.LANE_FOLLOW, description="next navigation command"

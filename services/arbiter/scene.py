@@ -32,10 +32,9 @@ from schemas.llm import (
     RoadContext,
     SceneQuery,
 )
-from schemas.planner import OBJECT_COLUMNS, Plan
+from schemas.planner import Plan
 from schemas.sim import JunctionControl, LaneMarking, SensorFrame
-from services.arbiter.slow_safety import reference_line
-from services.driving.geometry import to_world, wrap_angle
+from services.driving.geometry import wrap_angle
 from services.driving.kinematics import EGO_WIDTH_M
 from services.driving.road import Lane, Town
 from services.slow_llm.decisions import offered_decisions
@@ -325,36 +324,6 @@ def next_command(
     return NavCommand.LANE_FOLLOW, float(dist)
 
 
-_YAW = OBJECT_COLUMNS.index("yaw_rad")
-
-
-def objects_in_lane_frame(
-    town: Town,
-    place: Placement,
-    route_xy: np.ndarray,
-    objects: np.ndarray,
-    pose: tuple[float, float, float],
-) -> np.ndarray:
-    """Per object row: its lateral offset from the centre of the ego's lane
-    at the object's own place along that lane (followed along the route
-    plan), left positive, and its heading relative to the lane there. Round
-    a bend the car's frame, or the lane's heading where the car stands,
-    puts a car parked at the kerb ahead in the middle of the lane. Rows off
-    the stretch of lane looked at (far behind, far ahead) are NaN."""
-    obj = np.asarray(objects, dtype=np.float64).reshape(-1, len(OBJECT_COLUMNS))
-    out = np.full((len(obj), 2), np.nan, np.float32)
-    if not len(obj):
-        return out
-    ref = reference_line(town, place.lane, place.s_m, route_xy)
-    end = float(ref.s[-1])
-    for k, (x, y) in enumerate(to_world(obj[:, :2], *pose)):
-        s, d = ref.project(float(x), float(y))
-        if 0.0 < s < end:
-            rel = wrap_angle(pose[2] + obj[k, _YAW] - float(ref.heading_at(s)))
-            out[k] = d, float(rel)
-    return out
-
-
 def build_query(
     *,
     request_id: str,
@@ -375,16 +344,12 @@ def build_query(
         road = RoadContext(in_junction=plan.junction_prob > 0.5)
         rule = JunctionRule.NONE
         lane_index, count, width, offset, heading_error = 0, 1, 3.5, 0.0, 0.0
-        lane_frame = np.zeros((0, 2), np.float32)
     else:
         road, rule = road_context(town, place)
         lane_index = place.lane.index
         count = lane_count(town, place.lane)
         width, offset = place.lane.width_m, place.offset_m
         heading_error = float(wrap_angle(pose[2] - place.lane.heading_at(place.s_m)))
-        lane_frame = objects_in_lane_frame(
-            town, place, np.asarray(frame.route_xy_m), plan.objects, pose
-        )
     offered = offered_decisions(
         road, lane_width_m=width, ego_width_m=EGO_WIDTH_M, holder_static=holder_static
     )
@@ -409,7 +374,6 @@ def build_query(
         lane_width_m=width,
         lateral_offset_m=round(offset, 2),
         heading_error_rad=round(heading_error, 3),
-        objects_lane=lane_frame,
         next_command=route[0],
         next_command_distance_m=round(max(route[1], 0.0), 1),
         junction_rule=rule,

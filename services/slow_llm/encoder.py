@@ -403,18 +403,12 @@ def _perceive(
     except ValueError:
         kind = ActorKind.STATIC
     # lateral position from the ego's lane centre, left positive, across the
-    # lane: from the map at the object's own place along the lane where the
-    # arbiter gave it (round a bend), else across the lane where the car
-    # stands (the car may stand at an angle to it: then a car straight
-    # ahead of its bonnet may well be in the next lane)
-    lane = query.objects_lane
-    if row < len(lane) and math.isfinite(float(lane[row, 0])):
-        d, yaw_lane = float(lane[row, 0]), float(lane[row, 1])
-    else:
-        turn = query.heading_error_rad
-        c, s = math.cos(turn), math.sin(turn)
-        d = x * s + y * c + query.lateral_offset_m
-        yaw_lane = yaw + turn
+    # lane (the car may stand at an angle to it: then a car straight ahead
+    # of its bonnet may well be in the next lane)
+    turn = query.heading_error_rad
+    c, s = math.cos(turn), math.sin(turn)
+    d = x * s + y * c + query.lateral_offset_m
+    yaw_lane = yaw + turn
     half_lat = _lateral_half_extent(yaw_lane, length, width)
     gap = max(
         0.0,

@@ -18,21 +18,13 @@ from services.arbiter.scene import (
     junction_ahead,
     lane_count,
     next_command,
-    objects_in_lane_frame,
     road_context,
     signal_ahead_within,
 )
-from services.driving.geometry import Polyline
 from services.driving.map_codec import map_data, town_from_map
-from services.driving.road import Lane, Town
+from services.driving.road import Town
 from services.sim.world.towns import load_town
-from tests.unit.arbiter.roadworld import (
-    Body,
-    Ego,
-    StraightRoad,
-    straight_town,
-    town_of_lanes,
-)
+from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad, straight_town
 
 
 @pytest.fixture(scope="module")
@@ -224,29 +216,3 @@ def test_route_progress_finds_the_car_after_a_long_gap() -> None:
     assert seg == 8 and frac == pytest.approx(0.25)
     _, distance = next_command(route, np.full(10, 4), seg, frac)
     assert distance == pytest.approx(30.0)
-
-
-def test_objects_round_a_bend_are_placed_along_the_lane() -> None:
-    """A lane runs straight, then bends left on a 20 m radius. From the
-    straight, a car on the lane centre 40 degrees round the bend sits 4.7 m
-    left of the ego's line, and a car parked 2.9 m outside the bend 2.5 m
-    left of it; along the lane the first is in it and the second is not."""
-    theta = np.radians(np.arange(0.0, 91.0, 2.0))
-    bend = np.column_stack((20.0 * np.sin(theta), 20.0 - 20.0 * np.cos(theta)))
-    lead_in = np.column_stack((np.arange(-30.0, 0.0, 2.0), np.zeros(15)))
-    lane = Lane(0, 0, Polyline(np.vstack((lead_in, bend))), 3.5, 13.9)
-    town = town_of_lanes("bend", [lane])
-    at = np.radians(40.0)
-
-    def on_arc(radius: float) -> list[float]:
-        x, y = radius * np.sin(at), 20.0 - radius * np.cos(at)
-        return [x + 5.0, y, float(at), 0.0, 4.6, 1.9, 0.9, 1.0]  # ego at x = -5
-
-    rows = np.array([on_arc(20.0), on_arc(22.9), [-60.0, 0, 0, 0, 4.6, 1.9, 0.9, 1]])
-    place = Placement(lane, 25.0, 0.0)
-    route = np.array([[-30.0, 0.0], [0.0, 0.0], [20.0, 20.0]])
-    got = objects_in_lane_frame(town, place, route, rows, (-5.0, 0.0, 0.0))
-    assert rows[0, 1] > 4.0 and rows[1, 1] > 2.0  # the car frame: both off left
-    assert got[0].tolist() == pytest.approx([0.0, 0.0], abs=0.15)  # in the lane
-    assert got[1, 0] == pytest.approx(-2.9, abs=0.15)  # outside the bend, right
-    assert np.isnan(got[2]).all()  # far behind the stretch of lane looked at

@@ -183,20 +183,6 @@ def test_lane_assignment_follows_the_lane_when_the_car_stands_at_an_angle() -> N
     assert straight.lane == 0  # read along the car, it would block the lane
 
 
-def test_lane_assignment_round_a_bend_takes_the_map_placement() -> None:
-    """In a bend the car's frame puts a car parked at the kerb 11 m on
-    straight ahead of it; the arbiter's placement along the lane (its
-    offset from the lane centre where it stands) puts it off the lane, and
-    a row it could not place keeps the car-frame reading."""
-    parked, other = obj(11.0, 1.9), obj(11.0, 1.9)
-    q = query([parked, other]).model_copy(
-        update={"objects_lane": np.array([[2.9, 0.0], [np.nan, np.nan]], np.float32)}
-    )
-    placed, unplaced = describe(q).participants
-    assert placed.occupancy is Occupancy.NONE and placed.side is LaneSide.LEFT
-    assert unplaced.occupancy is not Occupancy.NONE  # read across the car
-
-
 def test_half_in_lane_room_to_pass() -> None:
     half = describe(query([obj(10.0, -1.6)])).participants[0]
     assert half.occupancy is Occupancy.RIGHT_PART
