@@ -7,14 +7,11 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import threading
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from schemas import AdminOp
-from services.common.fake_bus import FakeBus, FakeNetwork
 from services.eval.bench import (
     FULL,
     QUICK,
@@ -38,8 +35,7 @@ from services.eval.bench_sim import TimedSimService
 from services.eval.bench_stack import BenchStack, timings_sample
 from services.eval.planner_check import PlannerUnavailable, planner_missing
 from services.sim.config import SimConfig
-from services.sim.expert_main import ExpertAgent
-from tests.unit.sim.test_route_end import SHORT, admin, wait_end
+from tests.unit.sim.test_route_end import drive_with_expert
 
 TINY = BenchSizes(
     world_ticks=12,
@@ -274,28 +270,11 @@ def test_the_timed_world_service_drives_a_route_and_writes_one_row_a_tick(
 ) -> None:
     """The world service the stack benchmark times: a route driven by the
     expert in lockstep ends completed, with one timing row per tick."""
-    net = FakeNetwork()
-    sim_bus, agent_bus, eval_bus = (FakeBus(net, run="timed") for _ in range(3))
     timings = tmp_path / "timings.json"
-    service = TimedSimService(sim_bus, SimConfig(agent_wait_s=10.0), timings)
-    agent = ExpertAgent(agent_bus)
-    stop = threading.Event()
-
-    def drive() -> None:
-        while not stop.is_set():
-            agent.step(0.05)
-
-    thread = threading.Thread(target=drive, daemon=True)
-    try:
-        assert admin(eval_bus, AdminOp.LOAD_ROUTE, route=SHORT, seed=1).ok
-        thread.start()
-        assert admin(eval_bus, AdminOp.START).ok
-        wait_end(eval_bus, 120.0)
-        record = admin(eval_bus, AdminOp.RESULTS).record
-    finally:
-        stop.set()
-        thread.join(5.0)
-        service.close()
+    record, _ = drive_with_expert(
+        SimConfig(agent_wait_s=10.0),
+        make_service=lambda bus, cfg: TimedSimService(bus, cfg, timings),
+    )
     data = json.loads(timings.read_text())
     assert record.status == "Completed" and data["status"] == "Completed"
     assert len(data["rows"]) == record.lead["ticks"]

@@ -41,12 +41,13 @@ def route_ends(events) -> list[str]:
     return [e.message for e in events.drain() if e.kind is EventKind.ROUTE_ENDED]
 
 
-def drive_with_expert(cfg: SimConfig, make_agent=ExpertAgent):
-    """(record, route-end messages) of SHORT driven by an expert agent."""
+def drive_with_expert(cfg: SimConfig, make_agent=ExpertAgent, make_service=SimService):
+    """(record, route-end messages) of SHORT driven by an expert agent, in
+    the world service ``make_service(bus, cfg)``."""
     net = FakeNetwork()
     sim_bus, agent_bus, eval_bus = (FakeBus(net, run="end") for _ in range(3))
     events = eval_bus.subscribe(EVENTS)
-    service = SimService(sim_bus, cfg)
+    service = make_service(sim_bus, cfg)
     agent = make_agent(agent_bus)
     stop = threading.Event()
 
