@@ -238,8 +238,9 @@ class SimService:
         slow wait, and the command of the same tick with ``defer_s = 0``
         that follows is the one applied.
         """
-        deadline = time.monotonic() + timeout_s
-        resend_at = time.monotonic() + self.config.resend_s
+        start = time.monotonic()
+        deadline = start + timeout_s
+        resend_at = start + self.config.resend_s
         declared_at: float | None = None
         try:
             while True:

@@ -27,7 +27,6 @@ from services.driving.kinematics import (
 )
 from services.driving.lane_table import LaneTable
 from services.driving.right_of_way import (
-    CHANGING_LANE_M,
     Occupancy,
     Occupant,
     add_occupant,
@@ -700,10 +699,7 @@ class World:
         idx = np.flatnonzero(tr.active & (tr.lane >= 0))
         lateral = tr.lateral[idx].tolist()
         for here, off in zip(tr.occupants(idx), lateral, strict=True):
-            if -CHANGING_LANE_M <= off <= CHANGING_LANE_M:  # add_occupant's append
-                occ.setdefault(here.lane, []).append(here)
-            else:
-                add_occupant(occ, self.town, here, off)
+            add_occupant(occ, self.town, here, off)
         if self.ego_lane >= 0:
             e = self.ego
             add_occupant(
