@@ -37,6 +37,11 @@ class ArbiterState(Stamped):
     active_rule: str = Field(
         default="", description="safety rule that set this tick's control"
     )
+    route_guard: bool = Field(
+        default=False,
+        description="the fast controller steered along the route's lanes through "
+        "a junction (the plan's waypoints had left them)",
+    )
     request_id: str = Field(default="", description="outstanding or last query")
     worker_id: str = Field(default="", description="worker that query went to")
 

@@ -180,6 +180,28 @@ class FastSafetyConfig(ServiceConfig):
     lateral_pid: PIDSettings = Field(
         default_factory=lambda: PIDSettings(kp=1.6, ki=0.4, kd=0.3, window=20)
     )
+    route_guard_m: float = Field(
+        default=1.5,
+        ge=0.0,
+        description="in a junction the car steers along the route's lanes "
+        "instead of the plan's waypoints while the waypoints' look-ahead point "
+        "is more than this from the lanes' (0: never; services/arbiter/route_guard.py)",
+    )
+    route_guard_before_m: float = Field(
+        default=8.0,
+        ge=0.0,
+        description="the route's path through a junction is taken this far "
+        "before its entry",
+    )
+    route_guard_after_m: float = Field(
+        default=10.0, ge=0.0, description="... and kept this far into the exit lane"
+    )
+    route_guard_lost_m: float = Field(
+        default=4.0,
+        gt=0.0,
+        description="... unless the car is more than this beside it (then it "
+        "is not on that path)",
+    )
     longitudinal_pid: PIDSettings = Field(
         default_factory=lambda: PIDSettings(kp=1.5, ki=0.3, kd=0.0, window=20)
     )

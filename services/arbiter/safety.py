@@ -50,10 +50,15 @@ earlier rule is the one reported:
    ``plan_start_speed_mps`` (no creeping up to it).
 
 Lateral control is a PID on the bearing of a look-ahead point of the
-waypoints. There is no creeping when the car is stuck: getting unstuck is
-the slow system's job (DESIGN §6). The result says which rule acted,
-which object holds the car, and whether a light or a sign holds it, so the
-handoff knows when the stop timer may run.
+waypoints. Through a junction on the route, where the arbiter hands in
+the route's lanes there (``services/arbiter/route_guard.py``), the
+controller steers along those lanes instead while the waypoints'
+look-ahead point is more than ``route_guard_m`` from theirs (until it is
+back within half of that), and the rules above then look along the lanes
+too: the car goes where it steers. There is no creeping when the car is
+stuck: getting unstuck is the slow system's job (DESIGN §6). The result
+says which rule acted, which object holds the car, and whether a light
+or a sign holds it, so the handoff knows when the stop timer may run.
 """
 
 from __future__ import annotations
@@ -70,7 +75,13 @@ from schemas.llm import JunctionRule
 from schemas.planner import Plan
 from services.arbiter.config import FastSafetyConfig
 from services.arbiter.occupancy import Detections, EgoPath, Hit, occupancy
-from services.arbiter.tracking import Actuation, LateralTracker, SpeedTracker, actuate
+from services.arbiter.tracking import (
+    MIN_AIM_M,
+    Actuation,
+    LateralTracker,
+    SpeedTracker,
+    actuate,
+)
 from services.driving.control import stopping_distance_m, waypoint_speed_mps
 from services.driving.geometry import wrap_angle
 from services.driving.kinematics import (
@@ -293,6 +304,8 @@ class FastResult:
     traffic_stop: bool
     """A red light or a stop sign is being obeyed."""
     constraints: tuple[Constraint, ...] = field(default=())
+    route_guard: bool = False
+    """The car steered along the route's lanes, not the waypoints."""
 
 
 def plan_speed_mps(plan: Plan, points: int) -> float:
@@ -487,6 +500,7 @@ class FastController:
         self.light_memory = LightMemory()
         self._last_t: float | None = None
         self._obstacle_seen_s: float | None = None
+        self._guarding = False
 
     def reset(self) -> None:
         """Forget everything (a new route)."""
@@ -496,6 +510,7 @@ class FastController:
         self.light_memory = LightMemory()
         self._last_t = None
         self._obstacle_seen_s = None
+        self._guarding = False
 
     def _obstacle_ahead(self, scene: Scene) -> bool:
         """An object within ``hold_gap_m`` on the path now, or within the
@@ -506,17 +521,46 @@ class FastController:
         seen = self._obstacle_seen_s
         return seen is not None and scene.sim_time_s - seen <= cfg.obstacle_memory_s
 
+    def guide(
+        self, plan: Plan, speed_mps: float, route_path: np.ndarray | None
+    ) -> EgoPath | None:
+        """The route's path (ego frame, from the car's centre) where the car
+        is to steer along it instead of the waypoints, else None."""
+        cfg = self.cfg
+        if route_path is None or cfg.route_guard_m <= 0.0:
+            self._guarding = False
+            return None
+        waypoints = EgoPath.from_waypoints(plan.waypoints_m, 0.0)
+        try:
+            route = EgoPath(np.asarray(route_path, dtype=np.float64))
+        except ValueError:
+            self._guarding = False
+            return None
+        if waypoints.length < MIN_AIM_M:
+            self._guarding = False
+            return None
+        d = min(self.lateral.lookahead_m(speed_mps), waypoints.length, route.length)
+        (aim, _), (lane_aim, _) = waypoints.at(d), route.at(d)
+        apart = float(np.hypot(*(aim - lane_aim)))
+        limit = cfg.route_guard_m / 2 if self._guarding else cfg.route_guard_m
+        self._guarding = apart > limit
+        return route if self._guarding else None
+
     def scene(
         self,
         plan: Plan,
         speed_mps: float,
         sim_time_s: float,
         map_line: MapStopLine | None = None,
+        guide: EgoPath | None = None,
     ) -> Scene:
-        """The rules' view of one plan."""
+        """The rules' view of one plan (along ``guide`` where the car steers
+        along the route's lanes)."""
         cfg = self.cfg
         det = Detections.from_rows(plan.objects, cfg.min_object_score)
-        path = EgoPath.from_waypoints(plan.waypoints_m, cfg.look_m)
+        path = EgoPath.from_waypoints(
+            plan.waypoints_m if guide is None else guide.points, cfg.look_m
+        )
         horizons = (0.0, *cfg.horizons_s)
         hits = occupancy(
             path,
@@ -573,9 +617,12 @@ class FastController:
         speed_mps: float,
         sim_time_s: float,
         map_line: MapStopLine | None = None,
+        route_path: np.ndarray | None = None,
     ) -> FastResult:
         """The control for this tick's plan at the measured speed, with the
-        map's stop line ahead where the arbiter has a map."""
+        map's stop line ahead and the route's path through the junction
+        (ego frame, ``route_guard.JunctionGuard``) where the arbiter has a
+        map."""
         cfg = self.cfg
         v = max(speed_mps, 0.0)
         dt = 0.0
@@ -583,7 +630,8 @@ class FastController:
             dt = sim_time_s - self._last_t
             self.stop_memory.odometer_m += v * dt
         self._last_t = sim_time_s
-        scene = self.scene(plan, v, sim_time_s, map_line)
+        guide = self.guide(plan, v, route_path)
+        scene = self.scene(plan, v, sim_time_s, map_line, guide)
         self.light_memory.update(scene, dt, cfg)
         obstacle_ahead = self._obstacle_ahead(scene)
         # off at a green: until the bumper is over the line, as standing at
@@ -614,7 +662,9 @@ class FastController:
         accel = float(
             np.clip(chosen.accel_mps2, -cfg.max_decel_mps2, cfg.comfort_accel_mps2)
         )
-        raw_path = EgoPath.from_waypoints(plan.waypoints_m, 0.0)
+        raw_path = guide
+        if raw_path is None:
+            raw_path = EgoPath.from_waypoints(plan.waypoints_m, 0.0)
         steer = self.lateral.steer(
             raw_path if scene.plan_speed_mps >= cfg.plan_stop_speed_mps else None, v
         )
@@ -648,4 +698,5 @@ class FastController:
             obstacle_hold=obstacle and (holder_row >= 0 or stalled),
             traffic_stop=traffic,
             constraints=tuple(constraints),
+            route_guard=guide is not None,
         )

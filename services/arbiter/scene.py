@@ -50,6 +50,7 @@ __all__ = [
     "next_command",
     "road_context",
     "signal_ahead_within",
+    "upcoming_plan",
 ]
 
 LOOK_AHEAD_M = 200.0
@@ -287,6 +288,19 @@ class RouteProgress:
 LOST_M = 25.0
 """Farther than this from the segments near the last one, the whole route
 plan is searched."""
+
+UPCOMING_POINTS = 8
+"""Plan points ahead that choose the lanes to follow (a plan point every
+40 m on a lane and one at each end of a junction connector: 140 m or more)."""
+
+
+def upcoming_plan(route_xy: np.ndarray, segment: int) -> np.ndarray:
+    """The plan points from the start of the car's segment on, ``UPCOMING_POINTS``
+    of them: where a route passes the same junction twice, only the pass the
+    car is on now chooses the connector to take."""
+    pts = np.asarray(route_xy, dtype=np.float64).reshape(-1, 2)
+    lo = max(segment, 0)
+    return pts[lo : lo + UPCOMING_POINTS]
 
 
 def _nearest_segment(

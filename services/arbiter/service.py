@@ -76,6 +76,7 @@ from services.arbiter.modes import (
     SlowStatus,
     next_mode,
 )
+from services.arbiter.route_guard import JunctionGuard
 from services.arbiter.safety import (
     HALF_LENGTH_M,
     TRAFFIC_RULES,
@@ -86,12 +87,15 @@ from services.arbiter.safety import (
     Rule,
 )
 from services.arbiter.scene import (
+    Placement,
     PoseFilter,
     RouteProgress,
     build_query,
     control_line_ahead,
+    junction_ahead,
     locate,
     next_command,
+    upcoming_plan,
 )
 from services.arbiter.slow_safety import SlowController, SlowResult
 from services.arbiter.tracking import Actuation
@@ -178,6 +182,12 @@ class ArbiterService:
         self._tracked_plan: tuple[Plan, Plan] | None = None
         self.slow = SlowController(self.cfg.slow, self.cfg.fast)
         self.pose = PoseFilter(self.cfg.gnss_gain)
+        fast_cfg = self.cfg.fast
+        self.junction_guard = JunctionGuard(
+            fast_cfg.route_guard_before_m,
+            fast_cfg.route_guard_after_m,
+            fast_cfg.route_guard_lost_m,
+        )
         self.signal_wait = SignalWait()
         self.progress = RouteProgress()
         self.handoff = HandoffState()
@@ -191,6 +201,7 @@ class ArbiterService:
         self._last_t = 0.0
         self._route_at: tuple[int, float] = (0, 0.0)
         self._line: MapStopLine | None = None
+        self._route_guarded = False
         self._asked_holder: tuple[tuple[float, float] | None, float] = (None, 0.0)
         self._towns: dict[tuple[str, int], Town] = {}
         self.counters = {
@@ -201,6 +212,7 @@ class ArbiterService:
             "queries": 0,
             "decisions": 0,
             "errors": 0,
+            "route_guard_ticks": 0,
         }
 
     # -- the loop --------------------------------------------------------------------
@@ -265,13 +277,18 @@ class ArbiterService:
             else None
         )
         self._line = self._map_line(ahead, route_xy, frame)
+        route_path = self._junction_path(
+            route.town, place, pose, upcoming_plan(route_xy, self._route_at[0])
+        )
         if plan is not None:
             plan = self._tracked(plan, pose)
         fast = (
-            self.fast.step(plan, frame.speed_mps, t, self._line)
+            self.fast.step(plan, frame.speed_mps, t, self._line, route_path)
             if plan is not None
             else None
         )
+        if fast is not None and fast.route_guard and self.handoff.mode is Mode.E2E:
+            self.counters["route_guard_ticks"] += 1
         held = self.handoff.mode is Mode.PROTECTIVE_STOP
         if held and plan is not None:
             route.memory.observe(t, np.asarray(plan.objects), pose)
@@ -338,6 +355,7 @@ class ArbiterService:
         self.slow.stop()
         self.pose.reset()
         self.progress.reset()
+        self.junction_guard.reset()
         self.signal_wait = SignalWait()
         self.handoff = HandoffState()
         self.plan = None
@@ -581,7 +599,7 @@ class ArbiterService:
                 answer.decision,
                 town=route.town,
                 pose=pose,
-                route_xy=np.asarray(frame.route_xy_m),
+                route_xy=upcoming_plan(np.asarray(frame.route_xy_m), self._route_at[0]),
                 plan=plan,
                 holder_xy=holder_xy,
                 holder_length_m=holder_len,
@@ -606,6 +624,32 @@ class ArbiterService:
             return None
         held = [c for c in fast.constraints if c.rule in TRAFFIC_RULES]
         return min(held, key=lambda c: c.accel_mps2) if held else None
+
+    def _junction_path(
+        self,
+        town: Town | None,
+        place: Placement | None,
+        pose: tuple[float, float, float],
+        route_xy: np.ndarray,
+    ) -> np.ndarray | None:
+        """The route's lanes through the junction the car is at (ego frame),
+        for the fast controller's route guard; None elsewhere."""
+        cfg = self.cfg.fast
+        if cfg.route_guard_m <= 0.0:
+            return None
+        entry = None
+        if town is not None and place is not None and not place.lane.is_connector:
+            ahead = junction_ahead(town, place, cfg.route_guard_before_m)
+            entry = ahead[2] if ahead is not None else None
+        return self.junction_guard.update(
+            town,
+            place.lane if place is not None else None,
+            place.s_m if place is not None else 0.0,
+            entry,
+            pose,
+            route_xy,
+            cfg.look_m,
+        )
 
     def _map_line(
         self,
@@ -711,6 +755,7 @@ class ArbiterService:
         pose: tuple[float, float, float],
     ) -> tuple[Actuation, str, float]:
         mode = self.handoff.mode
+        self._route_guarded = False
         if mode is Mode.SAFE_STOP or fast is None or plan is None:
             return BRAKE, "safe_stop", 0.0
         if mode is Mode.SLOW_EXEC and self.slow.run is not None:
@@ -720,6 +765,7 @@ class ArbiterService:
             if result.status is not SlowStatus.RUNNING:
                 self.slow_status, self.slow_reason = result.status, result.reason
             return result.actuation, result.rule, result.target_speed_mps
+        self._route_guarded = fast.route_guard
         return fast.actuation, fast.rule.value, fast.target_speed_mps
 
     def _publish(
@@ -769,6 +815,7 @@ class ArbiterService:
                 target_speed_mps=round(float(target_mps), 3),
                 live_workers=len(self.client.live()) if self.client else 0,
                 active_rule=rule,
+                route_guard=self._route_guarded,
                 request_id=request_id,
                 worker_id=worker_id,
             )

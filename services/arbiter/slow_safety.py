@@ -44,6 +44,7 @@ from schemas.planner import Plan
 from services.arbiter.config import FastSafetyConfig, SlowSafetyConfig
 from services.arbiter.modes import SlowStatus
 from services.arbiter.occupancy import Detections, EgoPath, occupancy
+from services.arbiter.route_guard import route_successor
 from services.arbiter.safety import (
     Constraint,
     Rule,
@@ -139,11 +140,9 @@ def reference_line(
     for _ in range(16):
         if covered >= ahead_m or not cur.successors:
             break
-        options = [town.lanes[k] for k in cur.successors]
-        if len(options) > 1 and len(route):
-            cur = min(options, key=lambda ln: _route_distance(ln, route))
-        else:
-            cur = options[0]
+        nxt = route_successor(town, cur, route)
+        assert nxt is not None
+        cur = nxt
         chunks.append(cur.position(np.arange(0.0, cur.length, 1.0)))
         covered += cur.length
     chunks.append(cur.position(np.array([cur.length])))
@@ -158,14 +157,6 @@ def _in_junction(town: Town | None, pose: tuple[float, float, float]) -> bool:
         return False
     place = town.locate(*pose)
     return place is not None and town.lanes[place[0]].is_connector
-
-
-def _route_distance(lane: Lane, route: np.ndarray) -> float:
-    probe = lane.position(np.linspace(0.0, lane.length, 5))
-    d = np.hypot(
-        probe[:, None, 0] - route[None, :, 0], probe[:, None, 1] - route[None, :, 1]
-    )
-    return float(d.min(axis=1).mean())
 
 
 def _waypoint_line(plan: Plan, pose: tuple[float, float, float]) -> Polyline:

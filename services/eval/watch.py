@@ -43,6 +43,7 @@ ARBITER_COLUMNS: tuple[str, ...] = (
     "target_speed_mps",
     "query_outstanding",
     "active_decision",
+    "route_guard",
 )
 """Columns of the arbiter samples in a route's trace file."""
 
@@ -73,6 +74,7 @@ def _row(state: ArbiterState) -> list[Any]:
         round(state.target_speed_mps, 2),
         state.query_outstanding,
         state.active_decision.value if state.active_decision else "",
+        state.route_guard,
     ]
 
 
@@ -82,6 +84,7 @@ def _change_key(state: ArbiterState) -> tuple[Any, ...]:
         state.active_rule,
         state.active_decision,
         state.query_outstanding,
+        state.route_guard,
     )
 
 
