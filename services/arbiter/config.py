@@ -136,6 +136,12 @@ class FastSafetyConfig(ServiceConfig):
         description="within this distance the HD map's stop line of a light or "
         "stop sign ahead replaces the planner's estimate of it (0: never)",
     )
+    map_stop_signs: bool = Field(
+        default=True,
+        description="a stop sign the HD map has at the junction ahead on the "
+        "car's lane is obeyed whatever the planner reads: a sign is fixed map "
+        "content (lights change, and only the planner sees them)",
+    )
     stop_speed_mps: float = Field(
         default=0.1, ge=0.0, description="a full stop (Leaderboard 1.0 stop sign)"
     )

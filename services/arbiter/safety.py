@@ -31,14 +31,16 @@ earlier rule is the one reported:
    the line), and where it has a stop sign, a red reading counts as the
    sign.
 4. ``stop_sign`` / ``stop_sign_wait`` — the stop-sign probability is above
-   its threshold: stop fully at the line (the map's, as for a light),
-   stand ``stop_hold_s``, then go, and ignore the sign for the next
-   ``stop_release_m``. Going is the controller's part: the network sees
-   one frame and cannot know that the car has already stood its time at
-   the line (its plan keeps standing there), so for ``stop_go_s`` after
-   the stop the plan's speed is at least ``stop_go_speed_mps`` unless an
-   object is close ahead (every rule above still brakes for what the car
-   would meet).
+   its threshold, or the map has a stop sign at the junction ahead on the
+   car's lane (``map_stop_signs``: a sign is fixed map content, and a
+   planner that misses one would run it): stop fully at the line (the
+   map's, as for a light), stand ``stop_hold_s``, then go, and ignore the
+   sign for the next ``stop_release_m``. Going is the controller's part:
+   the network sees one frame and cannot know that the car has already
+   stood its time at the line (its plan keeps standing there), so for
+   ``stop_go_s`` after the stop the plan's speed is at least
+   ``stop_go_speed_mps`` unless an object is close ahead (every rule above
+   still brakes for what the car would meet).
 5. ``idm_follow`` — IDM on the bumper gap to the first object on the path
    (services.driving.kinematics.idm_accel), keeping ``idm_jam_m`` to a
    leader and ``static_jam_m`` (room to steer round) to a standing object.
@@ -572,9 +574,10 @@ class FastController:
         red, sign = plan.red_light_prob, plan.stop_sign_prob
         if map_line is not None:
             both = max(red, sign)
-            red, sign = (
-                (both, 0.0) if map_line.rule is JunctionRule.SIGNAL else (0.0, both)
-            )
+            if map_line.rule is JunctionRule.SIGNAL:
+                red, sign = both, 0.0
+            else:
+                red, sign = 0.0, 1.0 if cfg.map_stop_signs else both
         return Scene(
             speed_mps=max(speed_mps, 0.0),
             plan_speed_mps=min(

@@ -19,9 +19,9 @@ CFG = FastSafetyConfig()
 
 
 def drive(
-    road: StraightRoad, seconds: float, flags=None, map_line=None
+    road: StraightRoad, seconds: float, flags=None, map_line=None, cfg=None
 ) -> list[FastResult]:
-    ctl = FastController(CFG)
+    ctl = FastController(cfg or CFG)
     out = []
     for _ in range(round(seconds / 0.05)):
         plan = road.plan(**(flags(road) if flags else {}))
@@ -287,6 +287,34 @@ def test_stop_sign_full_stop_then_go() -> None:
     assert {Rule.STOP_SIGN, Rule.STOP_SIGN_WAIT} <= {r for *_, r in trace}
     assert road.ego.front_x > line + 20.0  # then went on, sign still in view
     assert road.ego.v > 7.0
+
+
+def test_a_stop_sign_on_the_map_is_obeyed_though_the_planner_misses_it() -> None:
+    """The map has a stop sign at the junction ahead; the planner never reads
+    it. The car still stops fully at the map's line, stands, then goes; with
+    ``map_stop_signs`` off it runs the sign."""
+    line = 70.0
+    road = StraightRoad(ego=Ego(v=10.0), plan_speed_mps=10.0)
+    ctl = FastController(CFG)
+    trace = []
+    at_map = map_line_at(line, JunctionRule.STOP)
+    for _ in range(500):
+        result = ctl.step(road.plan(), road.ego.v, road.t, at_map(road))
+        road.step(result.actuation)
+        trace.append((road.ego.v, line - road.ego.front_x, result.rule))
+    standing = [a for v, a, _ in trace if v < CFG.stop_speed_mps]
+    assert standing and min(standing) > 0.0 and max(standing) < CFG.stop_near_line_m
+    assert Rule.STOP_SIGN_WAIT in {r for *_, r in trace}
+    assert road.ego.front_x > line + 20.0  # then went on
+
+    blind = StraightRoad(ego=Ego(v=10.0), plan_speed_mps=10.0)
+    results = drive(
+        blind,
+        12.0,
+        map_line=at_map,
+        cfg=CFG.model_copy(update={"map_stop_signs": False}),
+    )
+    assert blind.ego.front_x > line and min(r.target_speed_mps for r in results) > 5.0
 
 
 def stop_sign_at(line: float):
