@@ -209,14 +209,31 @@ class _Reasoner:
     def feasibility(self, decision: Decision) -> _Check:
         return getattr(self, f"_check_{decision.value.lower()}")()
 
-    def _static_obstruction(self) -> str | None:
-        """Why the holder is not a passable stationary obstruction, or None."""
+    def _person_at_obstruction(self) -> bool:
+        """The holder is a person standing still just before vehicles that have
+        stood for over ``LONG_STOP_S`` on an open road (the driver of a
+        broken-down car, or its warning triangle, which perception can take
+        for a person): part of a stationary obstruction."""
+        s, h = self.scene, self.holder
+        return (
+            h is not None
+            and h.kind in (ActorKind.PEDESTRIAN, ActorKind.BICYCLE)
+            and h.still
+            and s.stuck_queue
+        )
+
+    def _static_obstruction(self, *, other_lane: bool = False) -> str | None:
+        """Why the holder is not a passable stationary obstruction, or None;
+        ``other_lane``: for a pass through another lane, which leaves a
+        lane's width to a person standing at the obstruction."""
         s, h = self.scene, self.holder
         if h is None or h.lane != 0 or not h.in_path:
             return "nothing stands in my lane to pass"
         if not h.still:
             return f"{h.label} is moving, not an obstruction"
         if h.kind in (ActorKind.PEDESTRIAN, ActorKind.BICYCLE):
+            if other_lane and self._person_at_obstruction():
+                return None
             return f"{h.label} is a person; I do not drive round people in my lane"
         if s.queue_ahead and not s.stuck_queue:
             return "it is a queue: passing one car only puts me beside the next"
@@ -227,7 +244,7 @@ class _Reasoner:
     def _pass_plan(self) -> tuple[float, float] | _Check:
         """(length, duration) of a manoeuvre round the holder through another
         lane, or why there can be none."""
-        why = self._static_obstruction()
+        why = self._static_obstruction(other_lane=True)
         if why is not None:
             return _Check(False, why)
         h = self.holder
@@ -462,10 +479,9 @@ class _Reasoner:
             return Decision.HOLD, (
                 f"{h.label} is moving: it will clear by itself, so waiting costs little"
             )
-        if self._static_obstruction() is not None:
-            return Decision.HOLD, (
-                f"{self._static_obstruction()}; waiting is the safe choice"
-            )
+        why = self._static_obstruction(other_lane=True)
+        if why is not None:
+            return Decision.HOLD, f"{why}; waiting is the safe choice"
         nudge = (
             Decision.NUDGE_LEFT
             if h.room_left is not Room.NONE

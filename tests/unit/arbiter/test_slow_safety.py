@@ -237,6 +237,20 @@ def test_a_warning_triangle_and_its_car_are_passed_as_one() -> None:
     assert min(log.min_clearance.values()) > 0.3
 
 
+def test_a_person_standing_behind_a_broken_down_car_is_passed_with_it() -> None:
+    """A person (or a triangle read as one) 9 m behind a standing car: the
+    overtake passes both as one, beyond the car, a lane's width from the
+    person."""
+    car = Body(49.0, 0.0, 0.0, 0.0)
+    person = Body(40.0, 0.0, 0.0, 0.0, 0.6, 0.6, ActorKind.PEDESTRIAN)
+    road = StraightRoad(ego=Ego(x=person.x - 0.3 - 6.0 - 2.3), bodies=[person, car])
+    log = execute(road, Decision.OVERTAKE_LEFT, holder=person)
+    assert log.status is SlowStatus.COMPLETED, log.reason
+    assert road.ego.x - 2.3 > car.x + car.length / 2
+    assert log.min_clearance[0] > 1.0  # the person kept clear
+    assert log.min_clearance[1] > 0.3
+
+
 def test_no_sideways_move_when_the_obstacle_is_too_close_to_steer_round() -> None:
     car = Body(40.0, 0.0, 0.0, 0.0)
     road = StraightRoad(ego=Ego(x=car.x - car.length / 2 - 1.0 - 2.3), bodies=[car])

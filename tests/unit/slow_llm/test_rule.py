@@ -224,6 +224,24 @@ def test_a_line_that_stood_long_on_an_open_road_is_passed_as_an_obstruction() ->
     assert decide(query(line, stopped_for_s=45.0, signal=True))[0] is Decision.HOLD
 
 
+def test_a_person_at_a_long_stationary_car_is_passed_through_the_other_lane() -> None:
+    """A warning triangle read as a person, or the driver, standing 9 m behind
+    a broken-down car: after 40 s with nothing ahead to wait for, the two are
+    one stationary obstruction, passed only through the oncoming lane (a
+    lane's width from the person), never with a nudge within the lane."""
+    scene = [pedestrian(9.0, 0.0), obj(18.0, 0.0)]
+    assert decide(query(scene, stopped_for_s=30.0))[0] is Decision.HOLD
+    decision, answer = decide(query(scene, stopped_for_s=45.0))
+    assert decision is Decision.OVERTAKE_LEFT
+    assert not feasible(answer, Decision.NUDGE_LEFT)
+    assert decide(query([*scene, ONCOMING_NEAR], stopped_for_s=45.0))[0] in (
+        Decision.HOLD,
+        Decision.STOP,
+    )
+    # a person in the lane with no obstruction beyond is still never passed
+    assert decide(query([pedestrian(9.0, 0.0)], stopped_for_s=45.0))[0] is Decision.HOLD
+
+
 def test_a_queue_behind_a_car_is_still_a_queue_with_a_cone_in_front() -> None:
     queue = [obj(7.0, 0.0), obj(14.5, 0.0), cone(19.5, 0.0)]
     assert decide(query(queue))[0] is Decision.HOLD
