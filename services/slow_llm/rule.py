@@ -222,6 +222,29 @@ class _Reasoner:
             and s.stuck_queue
         )
 
+    def _beyond_holder(self) -> list[Participant]:
+        """Who else stands in my path just beyond the holder."""
+        h = self.holder
+        if h is None:
+            return []
+        return [
+            p
+            for p in self.path_ahead
+            if p is not h and p.distance.low_m <= h.distance.upper_m + 10.0
+        ]
+
+    def _parked_line(self) -> bool:
+        """The holder and every vehicle standing just beyond it leave room on
+        one side within my lane: cars parked in a row at the kerb, passed with
+        one nudge. A queue stands in the middle of the lane."""
+        h = self.holder
+        if h is None:
+            return False
+        line = [h, *self._beyond_holder()]
+        return all(p.room_left is not Room.NONE for p in line) or all(
+            p.room_right is not Room.NONE for p in line
+        )
+
     def _static_obstruction(self, *, other_lane: bool = False) -> str | None:
         """Why the holder is not a passable stationary obstruction, or None;
         ``other_lane``: for a pass through another lane, which leaves a
@@ -235,7 +258,7 @@ class _Reasoner:
             if other_lane and self._person_at_obstruction():
                 return None
             return f"{h.label} is a person; I do not drive round people in my lane"
-        if s.queue_ahead and not s.stuck_queue:
+        if s.queue_ahead and not s.stuck_queue and not self._parked_line():
             return "it is a queue: passing one car only puts me beside the next"
         if s.red_light:
             return "the light ahead is red: the car ahead is waiting, not stuck"
@@ -376,10 +399,11 @@ class _Reasoner:
                 f"{f'only about {free:g} m' if free > 0 else 'nothing'} of my lane "
                 f"is free on its {side}: too narrow even with a 1 m nudge",
             )
+        # parked in the same row, leaving the same side free: one nudge passes all
         others = [
             p
-            for p in self.path_ahead
-            if p is not h and p.distance.low_m <= h.distance.upper_m + 10.0
+            for p in self._beyond_holder()
+            if (p.room_left if side == "left" else p.room_right) is Room.NONE
         ]
         if others:
             return _Check(False, f"{_who(others[0])} also stands in my lane there")

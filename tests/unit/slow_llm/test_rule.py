@@ -140,6 +140,22 @@ def test_double_parked_car_without_room_to_nudge_is_overtaken() -> None:
     assert decision is Decision.OVERTAKE_LEFT
 
 
+def test_cars_parked_in_a_row_at_the_kerb_are_nudged_past_not_queued_behind() -> None:
+    """Two cars parked one after the other at the kerb, each leaving room on
+    its left, 25 m before a stop junction: a row of parked cars, passed with
+    one nudge. Cars standing in the middle of the lane there are a queue."""
+    parked = [obj(5.0, -1.6), obj(11.5, -1.5)]
+    decision, answer = decide(query(parked, junction_m=25.0, stop_sign=True))
+    assert decision is Decision.NUDGE_LEFT, answer["decision"]
+    assert "queue" not in answer["decision"]
+    queued = [obj(7.0, 0.0), obj(14.5, 0.0)]
+    assert decide(query(queued, junction_m=25.0, stop_sign=True))[0] is Decision.HOLD
+    # one of them in the middle of the lane: no nudge passes the row
+    mixed = [obj(5.0, -1.6), obj(11.5, 0.0)]
+    _, answer = decide(query(mixed, junction_m=25.0, stop_sign=True))
+    assert not feasible(answer, Decision.NUDGE_LEFT)
+
+
 def test_no_nudge_towards_a_car_in_the_neighbouring_lane() -> None:
     half_in = obj(10.0, -1.6)
     beside_pass = obj(12.0, 3.5, yaw=math.pi, speed=0.0)
