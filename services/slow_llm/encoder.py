@@ -295,13 +295,13 @@ class Scene:
 
     @property
     def open_road(self) -> bool:
-        """No junction, light or stop sign ahead within the map's look-ahead."""
+        """No light ahead within the map's look-ahead, and no junction (with
+        or without a stop sign) within ``QUEUE_REACH_M``."""
+        junction_near = (
+            self.junction_ahead_m is not None and self.junction_ahead_m < QUEUE_REACH_M
+        )
         return not (
-            self.in_junction
-            or self.junction_ahead_m is not None
-            or self.signal_ahead
-            or self.red_light
-            or self.stop_sign_ahead
+            self.in_junction or junction_near or self.signal_ahead or self.red_light
         )
 
     @property
@@ -344,6 +344,11 @@ def _room(free_m: float, lane_width_m: float, nudge_m: float) -> Room:
 LONG_STOP_S = 40.0
 """Stopped for longer than this, a line of standing vehicles on an open road
 is no longer a queue that clears by itself."""
+QUEUE_REACH_M = 100.0
+"""A queue before a stop sign or a priority junction moves every few
+seconds: one that has stood for over ``LONG_STOP_S`` does not reach back
+this far from the junction (about 15 cars). A light's queue is waited for
+at any distance the map sees."""
 
 
 def _stopped_text(stopped_for_s: float) -> str:

@@ -238,6 +238,11 @@ def test_a_line_that_stood_long_on_an_open_road_is_passed_as_an_obstruction() ->
     )
     assert decide(query(line, stopped_for_s=45.0, junction_m=35.0))[0] is Decision.HOLD
     assert decide(query(line, stopped_for_s=45.0, signal=True))[0] is Decision.HOLD
+    # a stop junction 150 m on: no queue for it stands that long this far back
+    far = query(line, stopped_for_s=45.0, junction_m=150.0, stop_sign=True)
+    assert decide(far)[0] is Decision.OVERTAKE_LEFT
+    far_light = query(line, stopped_for_s=45.0, junction_m=150.0, signal=True)
+    assert decide(far_light)[0] is Decision.HOLD
 
 
 def test_a_person_at_a_long_stationary_car_is_passed_through_the_other_lane() -> None:
