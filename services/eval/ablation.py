@@ -484,6 +484,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _finished(results: Path, route_ids: Sequence[str]) -> bool:
+    """Whether an agent's run in ``results`` holds every route of the file."""
+    try:
+        records = json.loads(results.read_text())["_checkpoint"]["records"]
+        done = {route_file_id(r) for r in records}
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    return set(route_ids) <= done
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from services.eval.main import EXIT_INTERRUPTED
@@ -501,7 +511,10 @@ def main(argv: list[str] | None = None) -> int:
         (agent, seed)
         for seed in args.seeds
         for agent in AGENTS
-        if not (args.resume and (out / f"{agent}-seed{seed}" / "results.json").exists())
+        if not (
+            args.resume
+            and _finished(out / f"{agent}-seed{seed}" / "results.json", route_ids)
+        )
     ]
     missing = planner_missing(args.checkpoint) if to_drive else None
     if missing is not None:
@@ -529,6 +542,8 @@ def main(argv: list[str] | None = None) -> int:
                 ]
                 if agent == "lead":
                     argv_eval += ["--workers", str(args.workers)]
+                if args.resume and results.exists():
+                    argv_eval.append("--resume")  # drive the routes it lacks
                 if args.checkpoint is not None:
                     argv_eval += ["--checkpoint", str(args.checkpoint)]
                 print(

@@ -169,3 +169,36 @@ def test_ablation_json_and_the_printed_table_agree_with_the_agents_results(
             printed
         )
     assert (out / "ablation.png").stat().st_size > 10_000
+
+
+def test_resume_drives_the_routes_an_interrupted_agent_run_lacks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A finished agent run is kept; one that lacks a route is resumed with
+    ``lead eval --resume`` (which drives only what it lacks), not taken as done."""
+    import services.eval.main as eval_main
+
+    routes = tmp_path / "routes.yaml"
+    routes.write_text(
+        "routes:\n"
+        + "".join(f"  - {{id: {r}, town: town02, path: [a1, b1]}}\n" for r in ROUTE_IDS)
+    )
+    out = tmp_path / "abl"
+    full = runs()
+    write_results(out / "ad-seed0", full["ad"][0], 2, {"agent": "ad"})
+    write_results(out / "lead-seed0", full["lead"][0][:1], 2, {"agent": "lead"})
+    calls: list[list[str]] = []
+
+    def fake_eval(argv: list[str]) -> int:
+        calls.append(argv)
+        write_results(out / "lead-seed0", full["lead"][0], 2, {"agent": "lead"})
+        return 0
+
+    monkeypatch.setattr(eval_main, "main", fake_eval)
+    code = ablation.main(
+        ["--routes", str(routes), "--seeds", "0", "--out", str(out), "--resume"]
+    )
+    assert code == 0
+    assert len(calls) == 1
+    argv = calls[0]
+    assert argv[argv.index("--agent") + 1] == "lead" and "--resume" in argv
