@@ -65,6 +65,7 @@ or a sign holds it, so the handoff knows when the stop timer may run.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import math
@@ -529,16 +530,12 @@ class FastController:
         """The route's path (ego frame, from the car's centre) where the car
         is to steer along it instead of the waypoints, else None."""
         cfg = self.cfg
-        if route_path is None or cfg.route_guard_m <= 0.0:
-            self._guarding = False
-            return None
+        route = None
+        if route_path is not None and cfg.route_guard_m > 0.0:
+            with contextlib.suppress(ValueError):  # fewer than two distinct points
+                route = EgoPath(np.asarray(route_path, dtype=np.float64))
         waypoints = EgoPath.from_waypoints(plan.waypoints_m, 0.0)
-        try:
-            route = EgoPath(np.asarray(route_path, dtype=np.float64))
-        except ValueError:
-            self._guarding = False
-            return None
-        if waypoints.length < MIN_AIM_M:
+        if route is None or waypoints.length < MIN_AIM_M:
             self._guarding = False
             return None
         d = min(self.lateral.lookahead_m(speed_mps), waypoints.length, route.length)

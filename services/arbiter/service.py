@@ -287,8 +287,6 @@ class ArbiterService:
             if plan is not None
             else None
         )
-        if fast is not None and fast.route_guard and self.handoff.mode is Mode.E2E:
-            self.counters["route_guard_ticks"] += 1
         held = self.handoff.mode is Mode.PROTECTIVE_STOP
         if held and plan is not None:
             route.memory.observe(t, np.asarray(plan.objects), pose)
@@ -766,6 +764,7 @@ class ArbiterService:
                 self.slow_status, self.slow_reason = result.status, result.reason
             return result.actuation, result.rule, result.target_speed_mps
         self._route_guarded = fast.route_guard
+        self.counters["route_guard_ticks"] += fast.route_guard
         return fast.actuation, fast.rule.value, fast.target_speed_mps
 
     def _publish(
