@@ -160,6 +160,13 @@ class FastSafetyConfig(ServiceConfig):
         description="after a full stop at a sign the car sets off for this long "
         "at stop_go_speed_mps at least, unless something is close ahead",
     )
+    stop_go_m: float = Field(
+        default=5.0,
+        ge=0.0,
+        description="after a full stop at a sign the car also sets off (as for "
+        "stop_go_s) until it has driven this far from where it stood: crossing "
+        "traffic may keep it at the line longer than stop_go_s",
+    )
     stop_go_speed_mps: float = Field(default=1.5, ge=0.0)
     signal_go_after_s: float = Field(
         default=2.0,

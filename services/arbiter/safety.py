@@ -37,10 +37,14 @@ earlier rule is the one reported:
    map's, as for a light), stand ``stop_hold_s``, then go, and ignore the
    sign for the next ``stop_release_m``. Going is the controller's part:
    the network sees one frame and cannot know that the car has already
-   stood its time at the line (its plan keeps standing there), so for
-   ``stop_go_s`` after the stop the plan's speed is at least
+   stood its time at the line (its plan keeps standing there), so until
+   the car has gone ``stop_go_m`` from where it stood (and for
+   ``stop_go_s`` at least) the plan's speed is at least
    ``stop_go_speed_mps`` unless an object is close ahead (every rule above
-   still brakes for what the car would meet).
+   still brakes for what the car would meet). The go is counted in metres,
+   not seconds: crossing traffic that keeps the car at the line longer
+   than a time window would leave it standing behind a plan that never
+   sets off.
 5. ``idm_follow`` — IDM on the bumper gap to the first object on the path
    (services.driving.kinematics.idm_accel), keeping ``idm_jam_m`` to a
    leader and ``static_jam_m`` (room to steer round) to a standing object.
@@ -205,11 +209,18 @@ class StopSignMemory:
     """Odometer reading when the last full stop was completed."""
     served_t_s: float | None = None
     """Sim time when the last full stop was completed."""
+    go_from_m: float | None = None
+    """Odometer reading at the last completed full stop (kept after the
+    sign's release, unlike ``served_at_m``)."""
     standing_since_s: float | None = None
 
-    def going(self, sim_time_s: float, go_s: float) -> bool:
-        """Within ``go_s`` after a completed full stop."""
-        return _within(self.served_t_s, sim_time_s, go_s)
+    def going(self, sim_time_s: float, go_s: float, go_m: float) -> bool:
+        """Within ``go_s`` after a completed full stop, or less than ``go_m``
+        driven since it."""
+        if _within(self.served_t_s, sim_time_s, go_s):
+            return True
+        start = self.go_from_m
+        return start is not None and self.odometer_m - start < go_m
 
 
 @dataclass
@@ -424,6 +435,7 @@ def stop_sign(scene: Scene, memory: StopSignMemory) -> Constraint | None:
             memory.standing_since_s = t
         if t - memory.standing_since_s >= cfg.stop_hold_s:
             memory.served_at_m = memory.odometer_m
+            memory.go_from_m = memory.odometer_m
             memory.served_t_s = t
             memory.standing_since_s = None
             return None
@@ -636,7 +648,7 @@ class FastController:
         obstacle_ahead = self._obstacle_ahead(scene)
         # off at a green: until the bumper is over the line, as standing at
         # the line itself the car no longer sees its light
-        going = self.stop_memory.going(sim_time_s, cfg.stop_go_s) or (
+        going = self.stop_memory.going(sim_time_s, cfg.stop_go_s, cfg.stop_go_m) or (
             self.light_memory.going(sim_time_s, cfg.signal_commit_s)
             and map_line is not None
         )

@@ -339,13 +339,40 @@ def test_after_a_full_stop_at_a_sign_the_controller_sets_off() -> None:
     assert road.ego.front_x > 70.0 + 10.0  # the stand at the line was broken
     # without the go the car stands at the line for good
     held = StraightRoad(ego=Ego(v=10.0), plan_speed_mps=10.0)
-    drive_cfg = FastSafetyConfig(stop_go_s=0.0)
+    drive_cfg = FastSafetyConfig(stop_go_s=0.0, stop_go_m=0.0)
     ctl = FastController(drive_cfg)
     flags = stop_sign_at(70.0)
     for _ in range(500):
         result = ctl.step(held.plan(**flags(held)), held.ego.v, held.t)
         held.step(result.actuation)
     assert held.ego.front_x < 70.0 and held.ego.v < 0.05
+
+
+def test_crossing_traffic_that_outlasts_the_stop_go_window_is_waited_out() -> None:
+    """A car crossing slowly just beyond the line holds the car there for
+    longer than ``stop_go_s`` after its stop; once it has gone, the car still
+    sets off (the go lasts until the car has left the line), and it never
+    comes close to the crossing car."""
+
+    def run(cfg: FastSafetyConfig) -> tuple[StraightRoad, float, set[str]]:
+        line = 70.0
+        car = Body(line + 6.0, -8.0, math.pi / 2, 0.5)
+        road = StraightRoad(ego=Ego(v=10.0), bodies=[car], plan_speed_mps=10.0)
+        ctl, flags = FastController(cfg), stop_sign_at(line)
+        closest, seen = math.inf, set()
+        for _ in range(900):
+            result = ctl.step(road.plan(**flags(road)), road.ego.v, road.t)
+            road.step(result.actuation)
+            closest = min(closest, road.clearance_m(car))
+            seen |= {c.rule.value for c in result.constraints}
+        return road, closest, seen
+
+    road, closest, seen = run(CFG)
+    assert {Rule.STOP_SIGN_WAIT.value, Rule.PREDICTED_COLLISION.value} <= seen
+    assert road.ego.front_x > 70.0 + 50.0 and closest > 1.0
+    # counted in seconds alone, the go is spent while the car waits
+    stuck, _, _ = run(CFG.model_copy(update={"stop_go_m": 0.0}))
+    assert stuck.ego.front_x < 70.0 and stuck.ego.v < 0.05
 
 
 def test_after_a_full_stop_at_a_sign_a_close_object_keeps_the_car_standing() -> None:
