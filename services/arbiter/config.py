@@ -168,6 +168,13 @@ class FastSafetyConfig(ServiceConfig):
         "traffic may keep it at the line longer than stop_go_s",
     )
     stop_go_speed_mps: float = Field(default=1.5, ge=0.0)
+    stop_approach_m: float = Field(
+        default=15.0,
+        ge=0.0,
+        description="a car whose plan stands this close to a stop sign's line, "
+        "but farther than stop_near_line_m, with nothing close ahead, is moved "
+        "up to the line at stop_go_speed_mps (0: never)",
+    )
     signal_go_after_s: float = Field(
         default=2.0,
         ge=0.0,

@@ -44,7 +44,13 @@ earlier rule is the one reported:
    still brakes for what the car would meet). The go is counted in metres,
    not seconds: crossing traffic that keeps the car at the line longer
    than a time window would leave it standing behind a plan that never
-   sets off.
+   sets off. Where the planner stands short of the line
+   (within ``stop_approach_m`` but not at it) with nothing close ahead, as
+   when the queue in front has moved on while the network takes the car
+   to be at the stop already, the controller moves it up to the line at
+   ``stop_go_speed_mps`` (the rule itself stops it there): the stop is the
+   controller's procedure, and a car that never reaches the line neither
+   makes its stop nor goes.
 5. ``idm_follow`` — IDM on the bumper gap to the first object on the path
    (services.driving.kinematics.idm_accel), keeping ``idm_jam_m`` to a
    leader and ``static_jam_m`` (room to steer round) to a standing object.
@@ -213,6 +219,8 @@ class StopSignMemory:
     """Odometer reading at the last completed full stop (kept after the
     sign's release, unlike ``served_at_m``)."""
     standing_since_s: float | None = None
+    approaching: bool = False
+    """Moving a car that stood short of the line up to it."""
 
     def going(self, sim_time_s: float, go_s: float, go_m: float) -> bool:
         """Within ``go_s`` after a completed full stop, or less than ``go_m``
@@ -536,6 +544,28 @@ class FastController:
         seen = self._obstacle_seen_s
         return seen is not None and scene.sim_time_s - seen <= cfg.obstacle_memory_s
 
+    def _approach_the_line(self, scene: Scene, obstacle_ahead: bool) -> bool:
+        """Whether to move the car up to a stop sign's line it stands short of
+        (see rule 4): it starts from a standstill with nothing close ahead
+        and lasts until the car is at the line, the sign is served or gone,
+        or something comes close ahead."""
+        cfg, memory = self.cfg, self.stop_memory
+        line = scene.line_m(JunctionRule.STOP)
+        short = (
+            memory.served_at_m is None
+            and scene.stop_sign_prob >= cfg.stop_sign_threshold
+            and line is not None
+            and cfg.stop_near_line_m <= line <= cfg.stop_approach_m
+            and not obstacle_ahead
+        )
+        if not short:
+            memory.approaching = False
+        elif scene.speed_mps < STANDING_MPS and (
+            scene.plan_speed_mps < cfg.plan_stop_speed_mps
+        ):
+            memory.approaching = True
+        return memory.approaching
+
     def guide(
         self, plan: Plan, speed_mps: float, route_path: np.ndarray | None
     ) -> EgoPath | None:
@@ -652,7 +682,9 @@ class FastController:
             self.light_memory.going(sim_time_s, cfg.signal_commit_s)
             and map_line is not None
         )
-        if going and not obstacle_ahead:
+        if (going or self._approach_the_line(scene, obstacle_ahead)) and not (
+            obstacle_ahead
+        ):
             scene = dataclasses.replace(
                 scene, plan_speed_mps=max(scene.plan_speed_mps, cfg.stop_go_speed_mps)
             )

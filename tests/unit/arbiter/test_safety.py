@@ -375,6 +375,49 @@ def test_crossing_traffic_that_outlasts_the_stop_go_window_is_waited_out() -> No
     assert stuck.ego.front_x < 70.0 and stuck.ego.v < 0.05
 
 
+def test_a_plan_that_stands_short_of_a_stop_line_is_moved_up_to_it() -> None:
+    """The network stands 8 m before the line (it takes the car to be at the
+    stop): the controller moves the car up to the line, where it makes its
+    full stop, and then goes; without that the car stands short for good."""
+    line = 70.0
+
+    def short_of_the_line(road: StraightRoad) -> dict:
+        ahead = line - road.ego.front_x
+        return {
+            "stop_sign_prob": 0.9 if -1.0 <= ahead <= 40.0 else 0.0,
+            "stop_line_x": line,
+            "plan_speed_mps": 0.0 if -1.0 <= ahead <= 8.0 else None,
+        }
+
+    def run(cfg: FastSafetyConfig) -> tuple[StraightRoad, list[tuple[float, float]]]:
+        road = StraightRoad(ego=Ego(v=8.0), plan_speed_mps=8.0)
+        ctl, stands = FastController(cfg), []
+        for _ in range(700):
+            result = ctl.step(road.plan(**short_of_the_line(road)), road.ego.v, road.t)
+            road.step(result.actuation)
+            if road.ego.v < CFG.stop_speed_mps:
+                stands.append((road.t, line - road.ego.front_x))
+        return road, stands
+
+    road, stands = run(CFG)
+    assert any(0.0 < ahead < CFG.stop_near_line_m for _, ahead in stands)
+    assert road.ego.front_x > line + 20.0
+    held, stands = run(CFG.model_copy(update={"stop_approach_m": 0.0}))
+    assert held.ego.front_x < line - CFG.stop_near_line_m and held.ego.v < 0.05
+    assert min(ahead for _, ahead in stands) > CFG.stop_near_line_m
+
+
+def test_a_car_standing_short_of_a_stop_line_behind_a_car_is_not_moved_up() -> None:
+    """The approach is only for a plan that stands with nothing close ahead:
+    behind a car standing at the line the ego keeps its gap."""
+    line = 70.0
+    queued = Body(line - 3.0, 0.0, 0.0, 0.0)
+    road = StraightRoad(ego=Ego(v=8.0), bodies=[queued], plan_speed_mps=8.0)
+    drive(road, 25.0, stop_sign_at(line))
+    assert road.ego.v < 0.05
+    assert queued.x - road.ego.x - EGO_LENGTH_M > 1.5
+
+
 def test_after_a_full_stop_at_a_sign_a_close_object_keeps_the_car_standing() -> None:
     line = 70.0
     parked = Body(line + 9.0, 0.0, 0.0, 0.0)  # just across the line, in the way
