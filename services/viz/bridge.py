@@ -18,7 +18,7 @@ import collections
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Self
 
 import foxglove
@@ -192,6 +192,8 @@ class BridgeStats:
     """Messages dropped because the bridge fell behind."""
     failed: int = 0
     """Messages that could not be converted (logged and skipped)."""
+    resent: collections.Counter[str] = field(default_factory=collections.Counter)
+    """Ticks the world sent again in lockstep (logged once), by stream."""
     routes_ended: int = 0
     maps: int = 0
     """HD maps fetched."""
@@ -245,6 +247,7 @@ class Bridge:
         self._republish = False
         self._infractions = 0
         self._last_ended: tuple[str, int] | None = None
+        self._last_tick: dict[str, tuple[str, int]] = {}
         topics: list[Any] = [TRUTH, PLAN, ARBITER_STATE, DECISIONS, EVENTS]
         if sensors:
             topics.insert(1, SENSORS)
@@ -376,7 +379,20 @@ class Bridge:
         self._static[topic] = (value, ns)
         self._emit(topic, lambda: value, ns)
 
+    def _resent(self, stream: str, route_id: str, tick: int) -> bool:
+        """Whether this tick of ``stream`` was logged already: in lockstep the
+        world sends a tick's frames again while the agent has not answered,
+        and a recording holds each tick once."""
+        key = (route_id, tick)
+        if self._last_tick.get(stream) == key:
+            self.stats.resent[stream] += 1
+            return True
+        self._last_tick[stream] = key
+        return False
+
     def _truth(self, truth: WorldTruth) -> None:
+        if self._resent("truth", truth.route_id, truth.tick):
+            return
         ns = self.timeline.log_time_ns(truth.sim_time_s, truth.route_id, "truth")
         key = (truth.route_id, self.timeline.segment_of("truth"))
         if key != self._route_key:
@@ -436,6 +452,8 @@ class Bridge:
         self._emit_static("/map/route", lambda: scene.route_scene(lanes, data, ns), ns)
 
     def _sensors(self, frame: SensorFrame) -> None:
+        if self._resent("sensors", frame.route_id, frame.tick):
+            return
         ns = self.timeline.log_time_ns(
             frame.sim_time_s, frame.route_id or None, "sensors"
         )

@@ -59,7 +59,7 @@ def _record(args: argparse.Namespace, shutdown: Shutdown) -> int:
     finally:
         bus.close()
     total = sum(stats.logged.values())
-    ticks = stats.received["truth"]
+    ticks = stats.received["truth"] - stats.resent["truth"]
     cpu_ms = 1e3 * (time.process_time() - cpu_start_s) / max(ticks, 1)
     _log.info(
         "recording finished",
@@ -69,6 +69,7 @@ def _record(args: argparse.Namespace, shutdown: Shutdown) -> int:
         routes=stats.routes_ended,
         dropped=stats.dropped,
         failed=stats.failed,
+        resent=dict(stats.resent),
         ticks=ticks,
         cpu_ms_per_tick=round(cpu_ms, 2),
     )

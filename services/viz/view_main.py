@@ -54,6 +54,7 @@ def _view(args: argparse.Namespace, shutdown: Shutdown) -> int:
         messages=sum(stats.logged.values()),
         dropped=stats.dropped,
         failed=stats.failed,
+        resent=dict(stats.resent),
     )
     return 0
 

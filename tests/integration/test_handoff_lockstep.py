@@ -185,7 +185,10 @@ def test_lockstep_runs_repeat_whatever_the_slow_system_takes(buses) -> None:
     records = []
     try:
         assert poll_until(lambda: arbiter.client.live() == {"w0"}, 10.0)
-        for delay in (0.0, 1.0):
+        # 3 s of wall time is far longer than the 1.5 s of sim time (30 ticks)
+        # after which a decision is due, even on a loaded machine, and within
+        # one attempt's 5 s
+        for delay in (0.0, 3.0):
             worker.delay_s = delay
             records.append(drive(eval_bus, route, 300.0, seed=3))
     finally:

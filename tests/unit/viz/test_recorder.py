@@ -167,8 +167,8 @@ def test_bad_input_is_counted_and_the_recording_goes_on(net, sim, drive, tmp_pat
     bus = FakeBus(net, run=RUN)
     recorder = Recorder(bus, path, origin_ns=ORIGIN)
     net.put(TRUTH.key(RUN), b"\x93not a world truth")
-    broken = drive.sensors[0].model_copy(
-        update={"lidar_bev": np.zeros((0, 2, 2), np.uint8)}
+    broken = drive.sensors[0].model_copy(  # a tick of its own, not a resend
+        update={"lidar_bev": np.zeros((0, 2, 2), np.uint8), "tick": 10_000}
     )
     sim.publish(SENSORS, broken)
     play(sim, drive, bridge=recorder.bridge)
