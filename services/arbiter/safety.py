@@ -682,9 +682,8 @@ class FastController:
             self.light_memory.going(sim_time_s, cfg.signal_commit_s)
             and map_line is not None
         )
-        if (going or self._approach_the_line(scene, obstacle_ahead)) and not (
-            obstacle_ahead
-        ):
+        approach = self._approach_the_line(scene, obstacle_ahead)
+        if (going or approach) and not obstacle_ahead:
             scene = dataclasses.replace(
                 scene, plan_speed_mps=max(scene.plan_speed_mps, cfg.stop_go_speed_mps)
             )
