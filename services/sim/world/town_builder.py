@@ -46,6 +46,12 @@ PARKING_M = 2.4
 """Width of a parking strip beside the outer lane [m]."""
 KERB_RADIUS_M = 6.5
 """Extra junction radius beyond where road edges meet [m]."""
+MIN_TURN_RADIUS_M = 6.5
+"""Least radius of the circle a turn's connector follows [m]. The ego's
+smallest turning circle (body centre, 2.8 m wheelbase at the 0.55 rad
+steering lock of ``services.driving.kinematics``) is 4.8 m; a car that
+tracks a lane needs room beyond it. At an acute corner the junction grows
+until its tightest right turn fits this circle."""
 LATERAL_ACCEL_MPS2 = 2.0
 """Lateral acceleration used for comfortable curve speeds [m/s^2]."""
 CONFLICT_DISTANCE_M = 2.2
@@ -114,6 +120,14 @@ class _RoadGeom:
     s_trim: tuple[float, float] = (0.0, 0.0)
     hw_right: float = 0.0
     hw_left: float = 0.0
+
+
+def _outer_lane_offset(rs: RoadSpec) -> float:
+    """Distance of a road's outermost lane centre from the road's centre line."""
+    count = max(rs.lanes_fwd, rs.lanes_bwd)
+    if rs.lanes_fwd == 0 or rs.lanes_bwd == 0:
+        return (count - 1) / 2 * rs.lane_width_m
+    return rs.median_m / 2 + (count - 0.5) * rs.lane_width_m
 
 
 def _direction_from(points: np.ndarray, at_start: bool, reach_m: float = 8.0) -> float:
@@ -252,6 +266,7 @@ class _Builder:
                 continue
             angles = [self._leave_angle(g, node) for g in roads]
             hw = [max(g.hw_left, g.hw_right) for g in roads]
+            outer = [_outer_lane_offset(g.spec) for g in roads]
             r = 4.0
             for i in range(len(roads)):
                 for j in range(len(roads)):
@@ -262,6 +277,11 @@ class _Builder:
                         continue
                     d = (hw[j] + hw[i] * math.cos(alpha)) / max(math.sin(alpha), 0.2)
                     r = max(r, d + KERB_RADIUS_M)
+                    # the right turn round this corner joins two outer lanes
+                    # offset towards it; a circle tangent to both has radius
+                    # r tan(alpha / 2) - offset
+                    offset = max(outer[i], outer[j])
+                    r = max(r, (MIN_TURN_RADIUS_M + offset) / math.tan(alpha / 2))
             self.radius[node] = min(r, 45.0)
 
     def make_lanes(self) -> None:
@@ -467,7 +487,14 @@ class _Builder:
         h0 = la.heading_at(la.length)
         h3 = lb.heading_at(0.0)
         dist = float(np.linalg.norm(p3 - p0))
-        k = 0.42 * dist if turn is not TurnKind.STRAIGHT else 0.35 * dist
+        if turn is TurnKind.STRAIGHT:
+            k = 0.35 * dist
+        else:
+            # handles of a circular arc's cubic fit where the turn is sharper
+            # than about 110 degrees (shorter ones cut its apex)
+            theta = abs(float(wrap_angle(h3 - h0)))
+            arc = 2.0 / 3.0 * math.tan(theta / 4.0) / max(math.sin(theta / 2.0), 0.2)
+            k = max(0.42, arc) * dist
         p1 = p0 + k * np.array([math.cos(h0), math.sin(h0)])
         p2 = p3 - k * np.array([math.cos(h3), math.sin(h3)])
         pts = bezier(p0, p1, p2, p3, 0.5)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from pathlib import Path
 
@@ -10,6 +11,11 @@ import pytest
 
 from schemas import MapData, decode, encode
 from schemas.sim import JunctionControl, TurnKind
+from services.driving.geometry import Polyline
+from services.driving.kinematics import (
+    EGO_WHEELBASE_M,
+    EgoParams,
+)
 from services.driving.map_codec import map_data, town_from_map
 from services.sim.world.graphics import render_town
 from services.sim.world.towns import NAMED_TOWNS, load_town
@@ -152,3 +158,43 @@ def test_every_town_renders(name: str, tmp_path: Path) -> None:
     assert (
         colours is not None and len(colours) > 6
     )  # asphalt, paint, buildings, lamps...
+
+
+def _tightest_radius_m(line: Polyline, span_m: float = 1.5) -> float:
+    """Smallest radius of a centre line: the least circumradius of three of
+    its points ``span_m`` apart along it."""
+    s = np.arange(span_m, line.length - span_m, 0.25)
+    if len(s) == 0:
+        return math.inf
+    a, b, c = line.position(s - span_m), line.position(s), line.position(s + span_m)
+    ab, bc, ca = (np.linalg.norm(u - v, axis=1) for u, v in ((a, b), (b, c), (c, a)))
+    cross = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
+    area2 = np.abs(cross)
+    radius = np.where(
+        area2 > 1e-9, ab * bc * ca / np.maximum(2 * area2, 1e-12), math.inf
+    )
+    return float(radius.min())
+
+
+def _ego_turning_radius_m() -> float:
+    """Body-centre radius of the ego at full steering lock."""
+    half = EGO_WHEELBASE_M / 2
+    beta = math.atan(0.5 * math.tan(EgoParams.max_steer_rad))
+    return half / math.sin(beta)
+
+
+@pytest.mark.parametrize(
+    "name,seed",
+    [(n, None) for n in NAMED_TOWNS] + [("procedural", s) for s in range(6)],
+)
+def test_every_turn_is_wider_than_the_egos_turning_circle(
+    name: str, seed: int | None
+) -> None:
+    town = load_town(name, seed)
+    least = _ego_turning_radius_m() * 1.1
+    tight = {
+        lane.id: round(r, 2)
+        for lane in town.lanes
+        if lane.is_connector and (r := _tightest_radius_m(lane.centre)) < least
+    }
+    assert not tight, f"connectors tighter than {least:.2f} m: {tight}"
