@@ -103,6 +103,7 @@ from services.arbiter.workers import Consultation, WorkerClient
 from services.common.bus import Bus, PendingReply
 from services.common.errors import QueryError
 from services.common.log import get_logger
+from services.common.ticks import TickGate, TickKind
 from services.driving.geometry import to_world
 from services.driving.map_codec import town_from_map
 from services.driving.road import Town
@@ -197,7 +198,7 @@ class ArbiterService:
         self.record: _Record | None = None
         self.slow_status: SlowStatus | None = None
         self.slow_reason = ""
-        self.last_tick = -1
+        self.ticks = TickGate()
         self._last_t = 0.0
         self._route_at: tuple[int, float] = (0, 0.0)
         self._line: MapStopLine | None = None
@@ -221,13 +222,11 @@ class ArbiterService:
         frame = self.sensors.recv(timeout_s)
         if frame is None:
             return False
-        if frame.route_id != (self.route.route_id if self.route else None) or (
-            frame.tick < self.last_tick
-        ):
+        kind = self.ticks.admit(frame.route_id, frame.tick)
+        if kind is TickKind.REPEAT:
+            return True  # already answered
+        if kind is TickKind.NEW_ROUTE:
             self._new_route(frame)
-        elif frame.tick <= self.last_tick:
-            return True  # a repeated frame: already answered
-        self.last_tick = frame.tick
         try:
             self.tick(frame)
         except Exception:

@@ -24,6 +24,7 @@ from services.common.cli import (
 from services.common.config import load_config
 from services.common.errors import ConfigError
 from services.common.log import RateLimiter, get_logger
+from services.common.ticks import TickGate, TickKind
 from services.fast_planner.config import PlannerConfig
 
 __all__ = ["PlannerAgent", "main"]
@@ -38,8 +39,7 @@ class PlannerAgent:
         self.planner = planner
         self.sensors = bus.subscribe(SENSORS)
         self.plans = bus.publisher(PLAN)
-        self.last_tick = -1
-        self.route_id = ""
+        self.ticks = TickGate()
         self.failures = 0
         self._limit = RateLimiter(1.0)
 
@@ -50,10 +50,8 @@ class PlannerAgent:
             return False
         newer = self.sensors.latest()
         frame = newer or frame
-        restarted = frame.route_id != self.route_id or frame.tick < self.last_tick
-        if not restarted and frame.tick <= self.last_tick:
+        if self.ticks.admit(frame.route_id, frame.tick) is TickKind.REPEAT:
             return True
-        self.route_id, self.last_tick = frame.route_id, frame.tick
         try:
             plan = self.planner.plan(frame)
         except Exception as exc:  # a bad frame costs one plan, not the service

@@ -40,6 +40,7 @@ __all__ = [
     "losses",
     "object_targets",
     "open_loop_metrics",
+    "recall_at_precision",
 ]
 
 HEAT_SIGMA_CELLS = 0.7
@@ -312,6 +313,24 @@ def _pr(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return precision, recall
 
 
+def recall_at_precision(
+    scores: np.ndarray, truth: np.ndarray, min_precision: float
+) -> float:
+    """The best recall of any threshold whose precision is at least
+    ``min_precision``: every distinct score is a threshold (the whole
+    precision-recall curve, not a grid of them). 1.0 without positives."""
+    if not truth.any():
+        return 1.0
+    order = np.argsort(-scores, kind="stable")
+    ranked, hits = scores[order], truth[order]
+    tp = np.cumsum(hits)
+    # a threshold keeps every frame scored at or above it: cut after ties
+    last = np.flatnonzero(np.r_[ranked[1:] != ranked[:-1], True])
+    precision = tp[last] / (last + 1)
+    ok = precision >= min_precision
+    return float(tp[last][ok].max() / truth.sum()) if ok.any() else 0.0
+
+
 def open_loop_metrics(
     waypoints: np.ndarray,
     waypoints_true: np.ndarray,
@@ -334,7 +353,8 @@ def open_loop_metrics(
     objects (props, which a network without them in its data takes for
     walkers: ``static_as_walker_20m`` counts those).
     Flags use a 0.5 probability threshold; ``red_light_recall_at_p90`` is
-    the best recall of any threshold with precision >= 0.9.
+    the best recall of any threshold with precision >= 0.9
+    (:func:`recall_at_precision`).
 
     With the frames' ``speed_mps``, the standing frames (below
     ``STANDING_MPS``) count too: of those where the expert sets off (its
@@ -396,13 +416,9 @@ def open_loop_metrics(
         out[f"{name}_precision"] = p
         out[f"{name}_recall"] = r
         out[f"{name}_positives"] = float(truth.sum())
-    truth = flags_true[:, 0] > 0.5
-    best = 0.0
-    for thr in np.linspace(0.05, 0.95, 19):
-        p, r = _pr(probs[:, 0] > thr, truth)
-        if p >= 0.9:
-            best = max(best, r)
-    out["red_light_recall_at_p90"] = best
+    out["red_light_recall_at_p90"] = recall_at_precision(
+        probs[:, 0], flags_true[:, 0] > 0.5, 0.9
+    )
     if speed_mps is not None:
         standing = speed_mps < STANDING_MPS
         want = waypoint_speed_mps(waypoints_true, dt_s, PLAN_SPEED_STEPS)

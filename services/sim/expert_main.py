@@ -21,6 +21,7 @@ from services.common.cli import (
 )
 from services.common.errors import QueryError
 from services.common.log import get_logger
+from services.common.ticks import TickGate, TickKind
 from services.driving.map_codec import town_from_map
 from services.sim.expert import Expert
 
@@ -40,8 +41,7 @@ class ExpertAgent:
         self.control = bus.publisher(CONTROL)
         self._experts: dict[tuple[str, int], Expert] = {}
         self.expert: Expert | None = None
-        self.route_id = ""
-        self.last_tick = -1
+        self.ticks = TickGate()
 
     def _load_expert(self) -> Expert | None:
         """The expert for the loaded town (the map is fetched once per route)."""
@@ -60,16 +60,14 @@ class ExpertAgent:
         truth = self.truth.recv(timeout_s)
         if truth is None:
             return False
-        restarted = truth.tick < self.last_tick  # the same route loaded again
-        if truth.route_id != self.route_id or self.expert is None or restarted:
-            self.route_id, self.last_tick = truth.route_id, -1
+        kind = self.ticks.admit(truth.route_id, truth.tick)
+        if kind is TickKind.NEW_ROUTE or self.expert is None:
             self.expert = self._load_expert()
             if self.expert is None:
                 return True
             self.expert.route_key = None
-        if truth.tick <= self.last_tick:
+        elif kind is TickKind.REPEAT:
             return True
-        self.last_tick = truth.tick
         c = self.expert.act(truth)
         self.control.put(
             ControlCommand(

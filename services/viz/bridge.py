@@ -54,6 +54,7 @@ from schemas.topics import (
 from services.common.bus import Bus, PendingReply, Subscription
 from services.common.errors import QueryError
 from services.common.log import RateLimiter, get_logger
+from services.common.ticks import TickGate, TickKind
 from services.viz import scene
 from services.viz.clock import Timeline
 
@@ -247,7 +248,7 @@ class Bridge:
         self._republish = False
         self._infractions = 0
         self._last_ended: tuple[str, int] | None = None
-        self._last_tick: dict[str, tuple[str, int]] = {}
+        self._ticks: dict[str, TickGate] = collections.defaultdict(TickGate)
         topics: list[Any] = [TRUTH, PLAN, ARBITER_STATE, DECISIONS, EVENTS]
         if sensors:
             topics.insert(1, SENSORS)
@@ -383,11 +384,9 @@ class Bridge:
         """Whether this tick of ``stream`` was logged already: in lockstep the
         world sends a tick's frames again while the agent has not answered,
         and a recording holds each tick once."""
-        key = (route_id, tick)
-        if self._last_tick.get(stream) == key:
+        if self._ticks[stream].admit(route_id, tick) is TickKind.REPEAT:
             self.stats.resent[stream] += 1
             return True
-        self._last_tick[stream] = key
         return False
 
     def _truth(self, truth: WorldTruth) -> None:

@@ -19,7 +19,7 @@ from services.fast_planner.train import (
     main,
     train,
 )
-from services.fast_planner.training import open_loop_metrics
+from services.fast_planner.training import open_loop_metrics, recall_at_precision
 from tests.unit.fast_planner.conftest import write_dataset
 
 
@@ -278,3 +278,16 @@ def test_setoff_metrics_count_plans_that_stand_where_the_expert_goes() -> None:
     assert m["setoff_frames"] == 2.0
     assert m["setoff_recall"] == pytest.approx(0.5)
     assert m["false_start_rate"] == pytest.approx(1.0)
+
+
+def test_recall_at_precision_walks_the_whole_curve() -> None:
+    """The best threshold can lie anywhere, below any fixed grid: here every
+    red light is found at precision 20/21 only when the threshold drops to
+    0.02; ties are kept or dropped together."""
+    scores = np.array([0.9] * 18 + [0.02] * 2 + [0.9] + [0.01] * 50)
+    truth = np.array([True] * 20 + [False] * 51)
+    assert recall_at_precision(scores, truth, 0.9) == pytest.approx(1.0)
+    assert recall_at_precision(scores, truth, 0.96) == pytest.approx(0.0)
+    tied = np.array([0.5] * 11)
+    assert recall_at_precision(tied, np.array([True] * 9 + [False] * 2), 0.9) == 0.0
+    assert recall_at_precision(tied, np.zeros(11, bool), 0.9) == 1.0
