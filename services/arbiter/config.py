@@ -72,6 +72,15 @@ class FastSafetyConfig(ServiceConfig):
         ge=0.0,
         description="lateral room kept to pedestrians and cyclists (they may step in)",
     )
+    squeeze_clearance_m: float = Field(
+        default=0.25,
+        ge=0.0,
+        description="lateral room kept, at squeeze_speed_mps, to a standing vehicle "
+        "or prop that only the full clearance touches (a narrow street's parked cars)",
+    )
+    squeeze_speed_mps: float = Field(
+        default=2.0, gt=0.0, description="speed cap while squeezing past"
+    )
     horizons_s: tuple[float, ...] = Field(
         default=(0.5, 1.0, 1.5, 2.0), description="predicted occupancy times"
     )

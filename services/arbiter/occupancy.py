@@ -22,7 +22,7 @@ from schemas.common import ActorKind
 from schemas.planner import OBJECT_COLUMNS
 from services.driving.corridor import SAMPLE_Q_M, Footprints, footprints, path_hits
 
-__all__ = ["Detections", "EgoPath", "Hit", "occupancy"]
+__all__ = ["VULNERABLE", "Detections", "EgoPath", "Hit", "occupancy"]
 
 _COL = {name: i for i, name in enumerate(OBJECT_COLUMNS)}
 

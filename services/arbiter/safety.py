@@ -61,6 +61,21 @@ earlier rule is the one reported:
    with an object close ahead starts only for a plan of at least
    ``plan_start_speed_mps`` (no creeping up to it).
 
+The path is a corridor of the car's width plus ``clearance_m`` to
+either side (``pedestrian_clearance_m`` for people). A standing vehicle or
+prop that only this margin touches, and that a corridor of
+``squeeze_clearance_m`` misses, is passed at ``squeeze_speed_mps`` at most
+instead of stopping the car: a narrow street lined with parked cars
+leaves less than the full margin to a car a little off its lane's centre,
+and every rule above would hold it there for good. Above that speed (with
+a little slack) the full margin holds and IDM slows the car towards the
+object first. Where such an object holds the car within ``hold_gap_m``
+and the centre line of the car's lane (from the map, along the route)
+passes it, the car steers along that line at the same speed cap instead
+of the waypoints (``lane_keep``): out of a turn a car can stand a little
+off its lane's centre beside a car parked at the kerb, behind waypoints
+that run straight on from where it stands.
+
 Lateral control is a PID on the bearing of a look-ahead point of the
 waypoints. Through a junction on the route, where the arbiter hands in
 the route's lanes there (``services/arbiter/route_guard.py``), the
@@ -87,7 +102,7 @@ from schemas.common import ActorKind
 from schemas.llm import JunctionRule
 from schemas.planner import Plan
 from services.arbiter.config import FastSafetyConfig
-from services.arbiter.occupancy import Detections, EgoPath, Hit, occupancy
+from services.arbiter.occupancy import VULNERABLE, Detections, EgoPath, Hit, occupancy
 from services.arbiter.tracking import (
     MIN_AIM_M,
     Actuation,
@@ -127,6 +142,17 @@ STANDING_MPS = 0.3
 
 LINE_GAIN_PER_S = 2.0
 """Gain of the speed law that stops the car at a line [1/s]."""
+
+SQUEEZE_SLACK_MPS = 0.5
+"""Squeezing past is judged up to this much above ``squeeze_speed_mps``
+(faster, the full clearance holds and IDM slows the car towards it)."""
+
+LANE_GAIN_M = 1.0
+"""Along the lane's centre the first object must be this much farther for
+the car to steer there instead of along the waypoints."""
+
+MAX_SQUEEZED = 4
+"""Standing objects passed at the narrow clearance in one tick, at most."""
 
 
 class Rule(enum.StrEnum):
@@ -196,6 +222,9 @@ class Scene:
     sim_time_s: float
     cfg: FastSafetyConfig
     map_line: MapStopLine | None = None
+    squeezed: tuple[int, ...] = ()
+    """Detections passed at ``squeeze_clearance_m``: standing vehicles or
+    props that only the margin of the full clearance touches."""
 
     def line_m(self, rule: JunctionRule) -> float | None:
         """The stop line to stop at for a light (``SIGNAL``) or a stop sign
@@ -328,6 +357,9 @@ class FastResult:
     constraints: tuple[Constraint, ...] = field(default=())
     route_guard: bool = False
     """The car steered along the route's lanes, not the waypoints."""
+    lane_keep: bool = False
+    """The car steered along its lane's centre past a standing object that
+    the waypoints' corridor runs into (``lane_path``)."""
 
 
 def plan_speed_mps(plan: Plan, points: int) -> float:
@@ -603,13 +635,18 @@ class FastController:
             plan.waypoints_m if guide is None else guide.points, cfg.look_m
         )
         horizons = (0.0, *cfg.horizons_s)
-        hits = occupancy(
-            path,
-            det,
-            horizons,
-            EGO_WIDTH_M / 2 + cfg.clearance_m,
-            cfg.pedestrian_clearance_m - cfg.clearance_m,
-        )
+        half = EGO_WIDTH_M / 2 + cfg.clearance_m
+        extra = cfg.pedestrian_clearance_m - cfg.clearance_m
+        hits = occupancy(path, det, horizons, half, extra)
+        squeezed: list[int] = []
+        if speed_mps <= cfg.squeeze_speed_mps + SQUEEZE_SLACK_MPS:
+            while (
+                hits[0] is not None
+                and len(squeezed) < MAX_SQUEEZED
+                and self._grazes(path, det, hits[0].detection)
+            ):
+                squeezed.append(hits[0].detection)
+                hits = occupancy(path, det, horizons, half, extra, frozenset(squeezed))
         red, sign = plan.red_light_prob, plan.stop_sign_prob
         if map_line is not None:
             both = max(red, sign)
@@ -631,6 +668,33 @@ class FastController:
             sim_time_s=sim_time_s,
             cfg=cfg,
             map_line=map_line,
+            squeezed=tuple(squeezed),
+        )
+
+    def _grazes(self, path: EgoPath, det: Detections, k: int) -> bool:
+        """Whether detection ``k`` stands and only the margin of the full
+        clearance touches it: the corridor at ``squeeze_clearance_m`` misses
+        it. People are never squeezed past (they may step in)."""
+        cfg = self.cfg
+        if int(det.kind[k]) in VULNERABLE or det.speed[k] >= cfg.standing_speed_mps:
+            return False
+        others = frozenset(range(len(det))) - {k}
+        narrow = EGO_WIDTH_M / 2 + cfg.squeeze_clearance_m
+        return occupancy(path, det, (0.0,), narrow, 0.0, others)[0] is None
+
+    def _held_at_the_side(self, scene: Scene) -> bool:
+        """Whether a standing vehicle or prop close ahead on the waypoints'
+        corridor holds the car at walking pace: after a turn the car can
+        stand a little off its lane's centre, beside a car parked at the
+        kerb, behind waypoints that run straight on from where it stands."""
+        hit, cfg = scene.now, self.cfg
+        if hit is None or scene.speed_mps > cfg.squeeze_speed_mps + SQUEEZE_SLACK_MPS:
+            return False
+        k = hit.detection
+        return (
+            int(scene.det.kind[k]) not in VULNERABLE
+            and scene.det.speed[k] < cfg.standing_speed_mps
+            and hit.distance_m - HALF_LENGTH_M < cfg.hold_gap_m
         )
 
     @staticmethod
@@ -660,11 +724,12 @@ class FastController:
         sim_time_s: float,
         map_line: MapStopLine | None = None,
         route_path: np.ndarray | None = None,
+        lane_path: np.ndarray | None = None,
     ) -> FastResult:
         """The control for this tick's plan at the measured speed, with the
-        map's stop line ahead and the route's path through the junction
-        (ego frame, ``route_guard.JunctionGuard``) where the arbiter has a
-        map."""
+        map's stop line ahead, the route's path through the junction (ego
+        frame, ``route_guard.JunctionGuard``) and the centre of the car's
+        lane ahead along the route (ego frame) where the arbiter has a map."""
         cfg = self.cfg
         v = max(speed_mps, 0.0)
         dt = 0.0
@@ -674,6 +739,17 @@ class FastController:
         self._last_t = sim_time_s
         guide = self.guide(plan, v, route_path)
         scene = self.scene(plan, v, sim_time_s, map_line, guide)
+        lane_keep = False
+        if guide is None and lane_path is not None and self._held_at_the_side(scene):
+            with contextlib.suppress(ValueError):  # fewer than two distinct points
+                lane = EgoPath(np.asarray(lane_path, dtype=np.float64))
+                along = self.scene(plan, v, sim_time_s, map_line, lane)
+                assert scene.now is not None
+                if (
+                    along.now is None
+                    or along.now.distance_m > scene.now.distance_m + LANE_GAIN_M
+                ):
+                    guide, scene, lane_keep = lane, along, True
         self.light_memory.update(scene, dt, cfg)
         obstacle_ahead = self._obstacle_ahead(scene)
         # off at a green: until the bumper is over the line, as standing at
@@ -686,6 +762,10 @@ class FastController:
         if (going or approach) and not obstacle_ahead:
             scene = dataclasses.replace(
                 scene, plan_speed_mps=max(scene.plan_speed_mps, cfg.stop_go_speed_mps)
+            )
+        if scene.squeezed or lane_keep:
+            scene = dataclasses.replace(
+                scene, plan_speed_mps=min(scene.plan_speed_mps, cfg.squeeze_speed_mps)
             )
         constraints = [
             c
@@ -741,5 +821,6 @@ class FastController:
             obstacle_hold=obstacle and (holder_row >= 0 or stalled),
             traffic_stop=traffic,
             constraints=tuple(constraints),
-            route_guard=guide is not None,
+            route_guard=guide is not None and not lane_keep,
+            lane_keep=lane_keep,
         )

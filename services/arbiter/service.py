@@ -97,14 +97,14 @@ from services.arbiter.scene import (
     next_command,
     upcoming_plan,
 )
-from services.arbiter.slow_safety import SlowController, SlowResult
+from services.arbiter.slow_safety import SlowController, SlowResult, reference_line
 from services.arbiter.tracking import Actuation
 from services.arbiter.workers import Consultation, WorkerClient
 from services.common.bus import Bus, PendingReply
 from services.common.errors import QueryError
 from services.common.log import get_logger
 from services.common.ticks import TickGate, TickKind
-from services.driving.geometry import to_world
+from services.driving.geometry import to_local, to_world
 from services.driving.map_codec import town_from_map
 from services.driving.road import Town
 
@@ -114,9 +114,12 @@ _log = get_logger("arbiter")
 
 SOURCE = "arbiter"
 MAX_AGE_S = 999.0
+"""Plan age reported when there is no plan at all (messages carry no inf)."""
 TURN_WITHIN_M = 25.0
 """A route command this far past a stop line is the turn at its junction."""
-"""Plan age reported when there is no plan at all (messages carry no inf)."""
+LANE_JOIN_M = 3.0
+"""The lane path handed to the fast controller joins the lane's centre this
+far ahead of the car's centre."""
 DEFER_GRACE_S = 1.0
 """Declared wait beyond the query deadline, for the real command to arrive."""
 REALTIME_PLAN_WAIT_S = 0.03
@@ -214,6 +217,7 @@ class ArbiterService:
             "decisions": 0,
             "errors": 0,
             "route_guard_ticks": 0,
+            "lane_keep_ticks": 0,
         }
 
     # -- the loop --------------------------------------------------------------------
@@ -282,7 +286,16 @@ class ArbiterService:
         if plan is not None:
             plan = self._tracked(plan, pose)
         fast = (
-            self.fast.step(plan, frame.speed_mps, t, self._line, route_path)
+            self.fast.step(
+                plan,
+                frame.speed_mps,
+                t,
+                self._line,
+                route_path,
+                self._lane_path(route.town, place, pose, route_xy)
+                if route_path is None
+                else None,
+            )
             if plan is not None
             else None
         )
@@ -648,6 +661,25 @@ class ArbiterService:
             cfg.look_m,
         )
 
+    def _lane_path(
+        self,
+        town: Town | None,
+        place: Placement | None,
+        pose: tuple[float, float, float],
+        route_xy: np.ndarray,
+    ) -> np.ndarray | None:
+        """The centre of the car's lane from the car on along the route (ego
+        frame, ``look_m`` long), for the fast controller's lane keeping past
+        a standing object; None off the map and in junctions."""
+        if town is None or place is None or place.lane.is_connector:
+            return None
+        line = reference_line(
+            town, place.lane, place.s_m, route_xy, 0.0, self.cfg.fast.look_m
+        )
+        local = to_local(line.points, *pose)
+        # from the car's centre, joining the lane a few metres ahead
+        return np.vstack(([0.0, 0.0], local[local[:, 0] >= LANE_JOIN_M]))
+
     def _map_line(
         self,
         ahead: tuple[JunctionRule, float] | None,
@@ -764,6 +796,7 @@ class ArbiterService:
             return result.actuation, result.rule, result.target_speed_mps
         self._route_guarded = fast.route_guard
         self.counters["route_guard_ticks"] += fast.route_guard
+        self.counters["lane_keep_ticks"] += fast.lane_keep
         return fast.actuation, fast.rule.value, fast.target_speed_mps
 
     def _publish(

@@ -12,7 +12,8 @@ from schemas.common import ActorKind
 from schemas.llm import JunctionRule
 from services.arbiter.config import FastSafetyConfig
 from services.arbiter.safety import FastController, FastResult, MapStopLine, Rule
-from services.driving.kinematics import EGO_LENGTH_M
+from services.driving.geometry import to_local
+from services.driving.kinematics import EGO_LENGTH_M, EGO_WIDTH_M
 from tests.unit.arbiter.roadworld import Body, Ego, StraightRoad
 
 CFG = FastSafetyConfig()
@@ -530,3 +531,76 @@ def test_garbage_rows_and_empty_waypoints_are_safe() -> None:
     result = FastController(CFG).step(junk, road.ego.v, road.t)
     assert result.rule is Rule.PLAN_STOP  # no waypoints: stop, no crash
     assert result.holder_row == -1  # NaN row and low-score row ignored
+
+
+def test_squeezes_past_a_parked_car_that_leaves_less_than_the_full_margin() -> None:
+    """A narrow street: the parked car's side is 0.35 m from the car's
+    (inside the 0.5 m clearance, outside the 0.25 m squeeze clearance). The
+    car slows to the squeeze speed beside it and drives on; with the full
+    margin only it stands behind it for good."""
+    parked = Body(25.0, -(EGO_WIDTH_M / 2 + 0.35 + 0.95), 0.0, 0.0)
+    road = StraightRoad(ego=Ego(v=8.0), bodies=[parked], plan_speed_mps=8.0)
+    log = []
+    ctl = FastController(CFG)
+    for _ in range(round(20.0 / 0.05)):
+        result = ctl.step(road.plan(), road.ego.v, road.t)
+        road.step(result.actuation)
+        log.append((road.ego.x, road.ego.v, road.clearance_m(parked)))
+    assert road.ego.x > parked.x + 20.0
+    beside = [v for x, v, _ in log if parked.x - 5.0 < x < parked.x]
+    assert beside and max(beside) <= CFG.squeeze_speed_mps + 0.2
+    assert min(c for _, _, c in log) > 0.3
+    assert road.ego.v > 6.0  # back to the plan's speed beyond it
+
+    strict = FastSafetyConfig(squeeze_clearance_m=CFG.clearance_m)
+    parked = Body(25.0, -(EGO_WIDTH_M / 2 + 0.35 + 0.95), 0.0, 0.0)
+    road = StraightRoad(ego=Ego(v=8.0), bodies=[parked], plan_speed_mps=8.0)
+    results = drive(road, 20.0, cfg=strict)
+    assert road.ego.v < 0.05 and road.ego.front_x < parked.x
+    assert results[-1].obstacle_hold
+
+
+def test_never_squeezes_past_a_person_or_a_car_in_the_path() -> None:
+    walker = Body(25.0, -(EGO_WIDTH_M / 2 + 0.35 + 0.3), 0.0, 0.0, 0.5, 0.6)
+    walker.kind = ActorKind.PEDESTRIAN
+    road = StraightRoad(ego=Ego(v=6.0), bodies=[walker], plan_speed_mps=6.0)
+    drive(road, 15.0)
+    assert road.ego.v < 0.05 and road.ego.front_x < walker.x
+    # a car 0.1 m from the car's side is too close even to squeeze past
+    tight = Body(25.0, -(EGO_WIDTH_M / 2 + 0.1 + 0.95), 0.0, 0.0)
+    road = StraightRoad(ego=Ego(v=6.0), bodies=[tight], plan_speed_mps=6.0)
+    drive(road, 15.0)
+    assert road.ego.v < 0.05 and road.ego.front_x < tight.x
+
+
+def _straight_on(plan, v: float):
+    """The plan with waypoints straight ahead of the car, wherever it stands."""
+    wp = np.column_stack((v * 0.5 * np.arange(1, 9), np.zeros(8))).astype(np.float32)
+    return plan.model_copy(update={"waypoints_m": wp.tolist()})
+
+
+def test_steers_along_its_lanes_centre_past_a_car_parked_into_its_corridor() -> None:
+    """Out of a turn the car stands 0.6 m right of its lane's centre, a car
+    parked at the kerb 8 m ahead overlapping its body, its waypoints
+    straight on. Along the lane's centre (from the map) there is room: the
+    car steers there and passes at the squeeze speed. With the waypoints
+    alone it stands for good."""
+    for lane_kept in (True, False):
+        parked = Body(12.0, -2.35, 0.0, 0.0)
+        road = StraightRoad(ego=Ego(y=-0.6), bodies=[parked], plan_speed_mps=5.0)
+        ctl = FastController(CFG)
+        closest, kept = math.inf, 0
+        for _ in range(round(20.0 / 0.05)):
+            e = road.ego
+            lane = np.array([[e.x + d, 0.0] for d in np.arange(3.0, 30.0, 1.0)])
+            local = np.vstack(([0.0, 0.0], to_local(lane, e.x, e.y, e.yaw)))
+            plan = _straight_on(road.plan(), 5.0)
+            result = ctl.step(plan, e.v, road.t, lane_path=local if lane_kept else None)
+            road.step(result.actuation)
+            closest = min(closest, road.clearance_m(parked))
+            kept += result.lane_keep
+        if lane_kept:
+            assert road.ego.x > parked.x + 10.0 and kept > 0
+            assert closest > 0.15  # the squeeze clearance, less the car's yaw
+        else:
+            assert road.ego.front_x < parked.x and road.ego.v < 0.05
