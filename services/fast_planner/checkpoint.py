@@ -94,6 +94,17 @@ def _read_config(path: Path) -> ModelConfig:
         raise CheckpointError(f"{cfg_file}: {where}: {first['msg']}") from exc
 
 
+def _embedded_config(raw: object) -> ModelConfig | None:
+    """The config saved inside a checkpoint, with the defaults of fields
+    added since (a checkpoint without ``red_light_head`` has none)."""
+    if not isinstance(raw, dict):
+        return None
+    try:
+        return ModelConfig.model_validate(raw)
+    except ValidationError:
+        return None
+
+
 def load_checkpoint(path: Path | str) -> tuple[PlannerNet, str]:
     """The network of a checkpoint (in eval mode) and its model id."""
     path = Path(path)
@@ -113,8 +124,9 @@ def load_checkpoint(path: Path | str) -> tuple[PlannerNet, str]:
             f"{path}: checkpoint version {blob.get('version')}, this code reads "
             f"{CHECKPOINT_VERSION}"
         )
-    if blob.get("config") != cfg.model_dump(mode="json"):
+    if _embedded_config(blob.get("config")) != cfg:
         embedded = blob.get("config") or {}
+        embedded = {**ModelConfig().model_dump(mode="json"), **embedded}
         differ = sorted(
             k
             for k in {*embedded, *cfg.model_dump(mode="json")}

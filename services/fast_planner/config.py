@@ -4,6 +4,7 @@ weights), training and the planner service."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -54,6 +55,12 @@ class ModelConfig(BaseModel):
     object_head_channels: int = Field(default=32, ge=8)
     object_classes: int = Field(default=4, ge=1, description="ActorKind 1..N")
     stop_line_range_m: float = Field(default=40.0, gt=0.0)
+    red_light_head: int = Field(
+        default=0,
+        ge=0,
+        description="hidden width of a dedicated red-light head on the state "
+        "token (its logit replaces the state head's); 0: none",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> ModelConfig:
@@ -131,6 +138,14 @@ class TrainConfig(ServiceConfig):
         "from where noise or a planner took the car) and as many others; "
         "focus options combine: the frames any of them picks",
     )
+    train_only: Literal["", "red_light_head"] = Field(
+        default="",
+        description="fine-tune only this part of the network, the rest frozen "
+        "(red_light_head: the state token is computed once per frame and the "
+        "head trained on it for `epochs` passes; needs model.red_light_head)",
+    )
+    head_lr: float = Field(default=3e-3, gt=0.0, description="lr of train_only")
+    head_batch_size: int = Field(default=256, ge=1)
     model: ModelConfig = Field(default_factory=ModelConfig)
 
 

@@ -180,6 +180,13 @@ class PlannerNet(nn.Module):
         self.state_head = nn.Sequential(
             nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 5 + SIGNAL_CLASSES)
         )
+        self.red_head: nn.Module | None = None
+        if cfg.red_light_head:
+            self.red_head = nn.Sequential(
+                nn.Linear(d, cfg.red_light_head),
+                nn.ReLU(),
+                nn.Linear(cfg.red_light_head, 1),
+            )
         # FPN back to stride 4 for the dense object map
         self.up16 = nn.Conv2d(d, c8, 1)
         self.lat8 = nn.Conv2d(c8, c8, 1)
@@ -242,7 +249,10 @@ class PlannerNet(nn.Module):
         out = self.decoder(queries, memory)
         steps = self.wp_head(out[:, : cfg.waypoints])
         waypoints = torch.cumsum(steps, dim=1)
-        state = self.state_head(out[:, cfg.waypoints])
+        token = out[:, cfg.waypoints]
+        state = self.state_head(token)
+        if self.red_head is not None:
+            state = torch.cat((self.red_head(token), state[:, 1:]), dim=1)
         side = cfg.bev_px // 16
         p16 = memory[:, : self.bev_tokens].transpose(1, 2).reshape(b, -1, side, side)
         p8 = self.mix8(

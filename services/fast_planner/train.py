@@ -42,7 +42,12 @@ from services.fast_planner.dataset import (
 )
 from services.fast_planner.model import PlannerNet
 from services.fast_planner.progress import Progress
-from services.fast_planner.training import Tensors, evaluate, losses
+from services.fast_planner.training import (
+    Tensors,
+    evaluate,
+    losses,
+    recall_at_precision,
+)
 
 __all__ = ["main", "train"]
 
@@ -165,15 +170,101 @@ def focus_frames(arrays: dict[str, np.ndarray], cfg: TrainConfig) -> np.ndarray 
 
 
 def _initial_weights(net: PlannerNet, path: Path) -> None:
+    """Start from a checkpoint of the same shape, or of the same shape but
+    for a red-light head this run adds (that head starts afresh)."""
     try:
         init, _ = load_checkpoint(path)
     except CheckpointError as exc:
         raise ConfigError(f"init_checkpoint: {exc}") from exc
-    if init.cfg != net.cfg:
+    adds_head = (
+        init.cfg.red_light_head == 0
+        and init.cfg.model_copy(update={"red_light_head": net.cfg.red_light_head})
+        == net.cfg
+    )
+    if init.cfg != net.cfg and not adds_head:
         raise ConfigError(
             f"init_checkpoint: {path}: its model config differs from this run's"
         )
-    net.load_state_dict(init.state_dict())
+    missing, unexpected = net.load_state_dict(init.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("red_head.") for k in missing):
+        raise ConfigError(f"init_checkpoint: {path}: its weights do not fit")
+
+
+def _state_tokens(net: PlannerNet, data: Tensors) -> tuple[torch.Tensor, torch.Tensor]:
+    """The decoder's state token of every frame (the input of the state
+    heads, eval mode) and the red-light labels."""
+    tokens: list[torch.Tensor] = []
+    hook = net.state_head.register_forward_hook(
+        lambda _m, inputs, _o: tokens.append(inputs[0].detach().clone())
+    )
+    net.eval()
+    try:
+        with torch.inference_mode():
+            for start in range(0, len(data), 64):
+                idx = np.arange(start, min(start + 64, len(data)))
+                net(*data.batch(idx).inputs())
+    finally:
+        hook.remove()
+    return torch.cat(tokens), (data.flags[:, 0] > 0.5).float()
+
+
+def _train_red_light_head(
+    net: PlannerNet, train_set: Tensors, val_set: Tensors, out: Path, cfg: TrainConfig
+) -> list[dict]:
+    """``train_only=red_light_head``: the network frozen, its state token
+    computed once per frame (kept beside ``out``, so a rerun skips that), the
+    red-light head trained on the tokens for ``cfg.epochs`` passes."""
+    head = net.red_head
+    if head is None:
+        raise ConfigError("train_only=red_light_head needs model.red_light_head > 0")
+    cache = out.with_suffix(".tokens.pt")
+    if cache.exists():
+        x_tr, y_tr, x_va, y_va = torch.load(cache, weights_only=True)
+        if len(x_tr) != len(train_set) or len(x_va) != len(val_set):
+            raise ConfigError(f"{cache}: made from other data; delete it")
+    else:
+        x_tr, y_tr = _state_tokens(net, train_set)
+        x_va, y_va = _state_tokens(net, val_set)
+        torch.save((x_tr, y_tr, x_va, y_va), cache)
+    _log.info("state tokens", train=len(x_tr), val=len(x_va), cache=str(cache))
+    gen = torch.Generator().manual_seed(cfg.seed)
+    with torch.no_grad():  # a seeded start, whatever came before
+        for layer in head.modules():
+            if isinstance(layer, torch.nn.Linear):
+                bound = 1.0 / math.sqrt(layer.in_features)
+                layer.weight.uniform_(-bound, bound, generator=gen)
+                layer.bias.uniform_(-bound, bound, generator=gen)
+    opt = torch.optim.AdamW(
+        head.parameters(), lr=cfg.head_lr, weight_decay=cfg.weight_decay
+    )
+    loss_fn = torch.nn.BCEWithLogitsLoss(
+        pos_weight=torch.tensor(cfg.red_light_pos_weight)
+    )
+    history: list[dict] = []
+    for epoch in range(cfg.epochs):
+        t_epoch = time.monotonic()
+        order = torch.randperm(len(x_tr), generator=gen)
+        total = 0.0
+        for start in range(0, len(order), cfg.head_batch_size):
+            i = order[start : start + cfg.head_batch_size]
+            loss = loss_fn(head(x_tr[i])[:, 0], y_tr[i])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(i)
+        with torch.no_grad():
+            p_val = torch.sigmoid(head(x_va)[:, 0]).numpy()
+        record = {
+            "epoch": epoch + 1,
+            "seconds": round(time.monotonic() - t_epoch, 2),
+            "loss_red_light": round(total / len(order), 4),
+            "val_red_light_recall_at_p90": round(
+                recall_at_precision(p_val, y_va.numpy() > 0.5, 0.9), 4
+            ),
+        }
+        history.append(record)
+        _log.info("epoch done", **record)
+    return history
 
 
 def train(
@@ -216,6 +307,15 @@ def train(
     net = PlannerNet(cfg.model)
     if cfg.init_checkpoint is not None:
         _initial_weights(net, cfg.init_checkpoint)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    config_json = cfg.model_dump(mode="json", exclude={"max_minutes", "threads"})
+    if cfg.train_only:
+        started = time.monotonic()
+        history = _train_red_light_head(net, train_set, val_set, out, cfg)
+        spent = time.monotonic() - started
+        return _finish(
+            net, val_set, out, info, history, spent, False, cfg, len(train_set)
+        )
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = len(train_set) // cfg.batch_size
     if steps_per_epoch == 0:
@@ -225,8 +325,6 @@ def train(
     epoch0 = 0
     spent_s = 0.0
     state_file = _state_path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    config_json = cfg.model_dump(mode="json", exclude={"max_minutes", "threads"})
     if state_file.exists():
         state = torch.load(state_file, map_location="cpu", weights_only=False)
         if state.get("config") != config_json or state.get("data") != info:
@@ -305,6 +403,24 @@ def train(
             break
     if progress is not None:
         progress.finish()
+    return _finish(
+        net, val_set, out, info, history, spent_s, stopped_early, cfg, len(train_set)
+    )
+
+
+def _finish(
+    net: PlannerNet,
+    val_set: Tensors,
+    out: Path,
+    info: dict,
+    history: list[dict],
+    spent_s: float,
+    stopped_early: bool,
+    cfg: TrainConfig,
+    frames_train: int,
+) -> dict:
+    """Validate on the whole held-out split, write the checkpoint and
+    ``metrics.json``; returns the report."""
     metrics = evaluate(net, val_set)
     rec = np.flatnonzero(val_set.recovery)
     if len(rec):
@@ -317,15 +433,15 @@ def train(
         "metrics": {k: round(float(v), 4) for k, v in metrics.items()},
         "data": {k: v for k, v in info.items() if not k.startswith("towns")}
         | {"towns_val": info["towns_val"]},
-        "frames_used": {"train": len(train_set), "val": len(val_set)},
+        "frames_used": {"train": frames_train, "val": len(val_set)},
         "train_seconds": round(spent_s, 1),
         "epochs": len(history),
         "stopped_early": stopped_early,
-        "threads": threads,
+        "threads": cfg.threads,
         "machine": f"{platform.machine()}, {os.cpu_count()} cpu",
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "history": history,
-        "settings": config_json,
+        "settings": cfg.model_dump(mode="json", exclude={"max_minutes", "threads"}),
     }
     model_id = save_checkpoint(out, net, extra={"metrics": report["metrics"]})
     report["model_id"] = model_id

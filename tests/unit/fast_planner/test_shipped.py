@@ -9,7 +9,7 @@ import numpy as np
 
 from services.eval.bench import sample_sensor_frame
 from services.fast_planner.checkpoint import config_path, load_checkpoint
-from services.fast_planner.config import DEFAULT_CHECKPOINT, PlannerConfig
+from services.fast_planner.config import DEFAULT_CHECKPOINT, ModelConfig, PlannerConfig
 from services.fast_planner.inference import Planner
 
 MAX_BYTES = 20 * 1024 * 1024
@@ -21,7 +21,7 @@ def test_the_shipped_checkpoint_is_small_and_its_metrics_are_its_own() -> None:
     net, model_id = load_checkpoint(DEFAULT_CHECKPOINT)
     report = json.loads((DEFAULT_CHECKPOINT.parent / "metrics.json").read_text())
     assert report["model_id"] == model_id
-    assert report["settings"]["model"] == net.cfg.model_dump(mode="json")
+    assert ModelConfig.model_validate(report["settings"]["model"]) == net.cfg
 
 
 def test_the_default_planner_drives_from_the_shipped_checkpoint() -> None:

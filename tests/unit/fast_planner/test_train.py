@@ -291,3 +291,68 @@ def test_recall_at_precision_walks_the_whole_curve() -> None:
     tied = np.array([0.5] * 11)
     assert recall_at_precision(tied, np.array([True] * 9 + [False] * 2), 0.9) == 0.0
     assert recall_at_precision(tied, np.zeros(11, bool), 0.9) == 1.0
+
+
+def test_a_red_light_head_is_trained_alone_on_a_frozen_network(
+    data: Path, tmp_path: Path, tiny: ModelConfig
+) -> None:
+    """``train_only=red_light_head`` adds a head to a trained network and
+    trains only it: every other weight, and so every other output, stays the
+    base checkpoint's; the red-light logit is the new head's."""
+    base = tmp_path / "base" / "p.pt"
+    train(data, base, cfg(tiny, epochs=1))
+    headed = tiny.model_copy(update={"red_light_head": 8})
+    out = tmp_path / "head" / "p.pt"
+    report = train(
+        data,
+        out,
+        cfg(headed, epochs=5, init_checkpoint=base, train_only="red_light_head"),
+    )
+    assert [h["epoch"] for h in report["history"]] == [1, 2, 3, 4, 5]
+    losses = [h["loss_red_light"] for h in report["history"]]
+    assert losses[-1] < losses[0]
+    assert "val_red_light_recall_at_p90" in report["history"][-1]
+    assert "red_light_recall_at_p90" in report["metrics"]
+    base_net, _ = load_checkpoint(base)
+    net, _ = load_checkpoint(out)
+    assert net.cfg.red_light_head == 8
+    tuned = dict(net.named_parameters())
+    for name, value in base_net.named_parameters():
+        assert torch.equal(value, tuned[name]), name
+    assert any(name.startswith("red_head.") for name in tuned)
+    # the same outputs but the red-light logit, which is the head's
+    g = torch.Generator().manual_seed(3)
+    bev = torch.randint(0, 255, (2, 3, tiny.bev_px, tiny.bev_px), generator=g)
+    cams = torch.rand(2, 3, 4, tiny.camera_px, generator=g) * 255
+    args = (
+        bev,
+        cams,
+        torch.tensor([3.0, 0.0]),
+        torch.zeros(2, 2),
+        torch.tensor([4, 4]),
+    )
+    base_net.eval()
+    net.eval()
+    with torch.no_grad():
+        a, b = base_net(*args), net(*args)
+    assert torch.allclose(a.waypoints, b.waypoints)
+    assert torch.allclose(a.state[:, 1:], b.state[:, 1:])
+    assert torch.allclose(a.object_map, b.object_map)
+    assert not torch.allclose(a.state[:, 0], b.state[:, 0])
+    # the tokens are kept: a second run skips computing them, same result
+    again = train(
+        data,
+        tmp_path / "head" / "p.pt",
+        cfg(headed, epochs=5, init_checkpoint=base, train_only="red_light_head"),
+    )
+
+    def untimed(history: list[dict]) -> list[dict]:
+        return [{k: v for k, v in h.items() if k != "seconds"} for h in history]
+
+    assert untimed(again["history"]) == untimed(report["history"])
+    with pytest.raises(ConfigError, match="red_light_head"):
+        train(
+            data,
+            tmp_path / "nohead" / "p.pt",
+            cfg(tiny, epochs=1, init_checkpoint=base, train_only="red_light_head"),
+        )
