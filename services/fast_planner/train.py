@@ -74,6 +74,12 @@ METRIC_LINES = (
 )
 
 
+def _settings(cfg: TrainConfig) -> dict:
+    """The settings that define a run (what it is resumed and reported by):
+    all but the time limit and the thread count."""
+    return cfg.model_dump(mode="json", exclude={"max_minutes", "threads"})
+
+
 def _state_path(out: Path) -> Path:
     return out.with_suffix(".state.pt")
 
@@ -308,7 +314,6 @@ def train(
     if cfg.init_checkpoint is not None:
         _initial_weights(net, cfg.init_checkpoint)
     out.parent.mkdir(parents=True, exist_ok=True)
-    config_json = cfg.model_dump(mode="json", exclude={"max_minutes", "threads"})
     if cfg.train_only:
         started = time.monotonic()
         history = _train_red_light_head(net, train_set, val_set, out, cfg)
@@ -325,6 +330,7 @@ def train(
     epoch0 = 0
     spent_s = 0.0
     state_file = _state_path(out)
+    config_json = _settings(cfg)
     if state_file.exists():
         state = torch.load(state_file, map_location="cpu", weights_only=False)
         if state.get("config") != config_json or state.get("data") != info:
@@ -441,7 +447,7 @@ def _finish(
         "machine": f"{platform.machine()}, {os.cpu_count()} cpu",
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "history": history,
-        "settings": cfg.model_dump(mode="json", exclude={"max_minutes", "threads"}),
+        "settings": _settings(cfg),
     }
     model_id = save_checkpoint(out, net, extra={"metrics": report["metrics"]})
     report["model_id"] = model_id
